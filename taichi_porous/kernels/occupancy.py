@@ -1,0 +1,269 @@
+"""Time-slabbed occupancy: prediction-set voxel marks and their count over all agents.
+
+Time is cut into global slabs k = 0..K-1. A *candidate* c is a polyline with ``count[c]``
+vertices at arc lengths ``arc[c, v]`` (m), uniform spacing ``ds_c = arc[c, n-1] / (n - 1)``
+(``ds_c = 0`` for a single vertex). During slab k the flyer of c occupies arcs
+``[lo_ck, hi_ck]`` (``windows[c, k]``; empty when ``lo > hi``). The conservative mark of slab k:
+
+    cell marked  iff  |centre - x_v| <= radius + grid.half_diagonal
+                      for some vertex v with  lo_ck - ds_c <= s_v <= hi_ck + ds_c  (window not empty)
+
+The extra vertex on each side covers the segments between vertices; the caller folds ds,
+separation and any other margin into ``radius``. Planar grids (nz == 1) measure distance in xy.
+
+Memory is O(K * cells) whatever the number of agents: one count grid ``count[k, i, j, l]`` (int16
+by default: exact while at most 32767 agents are added, which ``add_scratch`` enforces) and one
+uint8 scratch holding a single agent's marks. Per-agent sets are never stored; an agent's own set
+is re-marked into the scratch when it is needed (``forbidden``).
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from .. import runtime
+from ..grid import Grid
+
+_COUNT_TYPES = {"int16": (ti.i16, 2, np.iinfo(np.int16).max), "int32": (ti.i32, 4, np.iinfo(np.int32).max)}
+_BIG = np.iinfo(np.int32).max
+
+
+@ti.data_oriented
+class Occupancy:
+    """Count grid over K slabs plus one agent's scratch marks on ``grid``.
+
+    grid: the planning grid; slabs: K; count_dtype: "int16" (default) or "int32".
+    """
+
+    def __init__(self, grid: Grid, slabs: int, count_dtype: str = "int16") -> None:
+        runtime.ensure()
+        if int(slabs) < 1:
+            raise ValueError(f"slabs must be >= 1, got {slabs}")
+        if count_dtype not in _COUNT_TYPES:
+            raise ValueError(f"count_dtype {count_dtype!r}: expected one of {', '.join(_COUNT_TYPES)}")
+        self.grid = grid
+        self.slabs = int(slabs)
+        ctype, self._count_itemsize, self.max_agents = _COUNT_TYPES[count_dtype]
+        shape = (self.slabs, *grid.shape)
+        self.count = ti.field(ctype, shape=shape)
+        self.scratch = ti.field(ti.u8, shape=shape)
+        # Box of what the scratch holds: [k0, k1, i0, i1, j0, j1, l0, l1] (inclusive), so that
+        # adding and clearing touch only that box, not the whole K x cells grid.
+        self.box = ti.field(ti.i32, shape=8)
+        # Grid constants are baked into the kernels (they are fixed per instance).
+        self._origin = tuple(float(v) for v in grid.origin)
+        self._spacing = tuple(float(v) for v in grid.spacing)
+        self._half_diag = float(grid.half_diagonal)
+        self._planar = bool(grid.planar)
+        self._real = runtime.real_dtype()
+        self._added = 0  # net number of add_scratch(+1) calls: bounds every count
+        self.reset()
+
+    # ------------------------------------------------------------------ host API
+    def memory_bytes(self) -> int:
+        """Device bytes held: count grid + scratch + box."""
+        n = self.slabs * self.grid.cells
+        return n * self._count_itemsize + n + 8 * 4
+
+    def reset(self) -> None:
+        """Zero the counts and the scratch."""
+        self.count.fill(0)
+        self.scratch.fill(0)
+        self._empty_box()
+        self._added = 0
+
+    def mark(self, vertices, count, arc, windows, radius: float, accumulate: bool = False) -> None:
+        """Mark one agent's prediction set into the scratch.
+
+        vertices: (C, P, 3) float (m), NaN past ``count``; count: (C,) int vertices used;
+        arc: (C, P) float arc length of each vertex (m), arc[:, 0] = 0, uniform spacing;
+        windows: (C, K, 2) float [lo, hi] arc window per slab (m), empty when lo > hi;
+        radius: dilation (m) >= 0. The scratch is cleared first unless ``accumulate`` (then the
+        marks are OR-ed onto what it holds, e.g. a family passed in several batches). A cell is
+        1 however many candidates or vertices reach it. No monotonicity of the windows in k is
+        assumed: each vertex scans its K windows (cheap next to its ball of cells).
+        """
+        verts, cnt, arcs = self._check_candidates(vertices, count, arc)
+        win = np.ascontiguousarray(windows, dtype=runtime.np_real())
+        if win.shape != (verts.shape[0], self.slabs, 2):
+            raise ValueError(f"windows: expected shape {(verts.shape[0], self.slabs, 2)}, got {win.shape}")
+        if np.isnan(win).any():
+            raise ValueError("windows: NaN")
+        radius = float(radius)
+        if not (math.isfinite(radius) and radius >= 0.0):
+            raise ValueError(f"radius must be finite and >= 0, got {radius}")
+        if not accumulate:
+            self.clear_scratch()
+        if verts.shape[0] and verts.shape[1]:
+            self._mark(verts, cnt, arcs, win, radius + self._half_diag)
+
+    def add_scratch(self, sign: int = 1) -> None:
+        """count += sign * scratch (sign = +1 adds the scratch's agent, -1 removes it)."""
+        if sign not in (1, -1):
+            raise ValueError(f"sign must be +1 or -1, got {sign}")
+        if sign > 0 and self._added + 1 > self.max_agents:
+            raise OverflowError(f"more than {self.max_agents} agents in the count grid; use count_dtype='int32'")
+        box = self._box()
+        if box is not None:
+            self._add(sign, *box)
+        self._added += sign
+
+    def clear_scratch(self) -> None:
+        """Zero the scratch inside the box of what was marked since the last clear."""
+        box = self._box()
+        if box is not None:
+            self._clear(*box)
+        self._empty_box()
+
+    def scratch_numpy(self) -> np.ndarray:
+        """(K, nx, ny, nz) bool: the scratch."""
+        return self.scratch.to_numpy().astype(bool)
+
+    def count_numpy(self) -> np.ndarray:
+        """(K, nx, ny, nz) int32: agents marking each cell in each slab."""
+        return self.count.to_numpy().astype(np.int32)
+
+    def forbidden(self, vertices, count, own: bool) -> np.ndarray:
+        """(C, K, P) bool: the cell holding vertex v of candidate c is marked by another agent in slab k.
+
+        vertices: (C, P, 3) float (m), NaN past ``count``; count: (C,) int. own=True: the scratch
+        holds the asking agent's own set and that agent is in the count grid, so the test is
+        count - scratch > 0; own=False: the agent is not in the count grid, test count > 0.
+        Vertices outside the grid use the nearest border cell; entries past ``count`` are False.
+        """
+        verts, cnt, _ = self._check_candidates(vertices, count, None)
+        out = np.zeros((verts.shape[0], self.slabs, verts.shape[1]), np.uint8)
+        if out.size:
+            self._forbidden(verts, cnt, out, int(bool(own)))
+        return out.view(bool)
+
+    # ------------------------------------------------------------------ helpers
+    def _check_candidates(self, vertices, count, arc):
+        real = runtime.np_real()
+        verts = np.ascontiguousarray(vertices, dtype=real)
+        if verts.ndim != 3 or verts.shape[2] != 3:
+            raise ValueError(f"vertices: expected shape (C, P, 3), got {verts.shape}")
+        c, p = verts.shape[:2]
+        cnt = np.ascontiguousarray(count, dtype=np.int32)
+        if cnt.shape != (c,):
+            raise ValueError(f"count: expected shape ({c},), got {cnt.shape}")
+        if ((cnt < 0) | (cnt > p)).any():
+            raise ValueError(f"count: entries must lie in [0, {p}]")
+        used = np.arange(p)[None, :] < cnt[:, None]
+        if not np.isfinite(verts[used]).all():
+            raise ValueError("vertices: non-finite coordinate among the used vertices")
+        arcs = None
+        if arc is not None:
+            arcs = np.ascontiguousarray(arc, dtype=real)
+            if arcs.shape != (c, p):
+                raise ValueError(f"arc: expected shape ({c}, {p}), got {arcs.shape}")
+            if not np.isfinite(arcs[used]).all():
+                raise ValueError("arc: non-finite value among the used vertices")
+        return verts, cnt, arcs
+
+    def _empty_box(self) -> None:
+        self.box.from_numpy(np.array([_BIG, -1] * 4, np.int32))
+
+    def _box(self):
+        """Inclusive box (k0, k1, i0, i1, j0, j1, l0, l1) of the marks, or None if nothing is marked."""
+        b = self.box.to_numpy()
+        return None if b[1] < b[0] else tuple(int(v) for v in b)
+
+    # ------------------------------------------------------------------ kernels
+    @ti.func
+    def _axis_range(self, x, reach, axis: ti.template()):
+        """Inclusive index range of cells along ``axis`` whose centre is within ``reach`` of x."""
+        o = ti.static(self._origin[axis])
+        h = ti.static(self._spacing[axis])
+        n = ti.static(self.grid.shape[axis])
+        a = ti.max(ti.cast(ti.ceil((x - reach - o) / h - 0.5), ti.i32), 0)
+        b = ti.min(ti.cast(ti.floor((x + reach - o) / h - 0.5), ti.i32), n - 1)
+        return a, b
+
+    @ti.func
+    def _slab_active(self, win: ti.template(), c, k, s, ds) -> bool:
+        lo = win[c, k, 0]
+        hi = win[c, k, 1]
+        return lo <= hi and s >= lo - ds and s <= hi + ds
+
+    @ti.kernel
+    def _mark(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),
+              arcs: ti.types.ndarray(ndim=2), win: ti.types.ndarray(ndim=3), reach: ti.f64):
+        real = self._real
+        o = ti.static(self._origin)
+        h = ti.static(self._spacing)
+        r = ti.cast(reach, real)
+        r2 = r * r
+        for c, v in ti.ndrange(verts.shape[0], verts.shape[1]):
+            n = cnt[c]
+            if v < n:
+                ds = ti.cast(0.0, real)
+                if n > 1:
+                    ds = (arcs[c, n - 1] - arcs[c, 0]) / (n - 1)
+                s = arcs[c, v]
+                k0 = self.slabs
+                k1 = -1
+                for k in range(self.slabs):
+                    if self._slab_active(win, c, k, s, ds):
+                        k0 = ti.min(k0, k)
+                        k1 = k
+                x = ti.Vector([verts[c, v, 0], verts[c, v, 1], verts[c, v, 2]])
+                i0, i1 = self._axis_range(x[0], r, 0)
+                j0, j1 = self._axis_range(x[1], r, 1)
+                l0, l1 = 0, 0
+                if ti.static(not self._planar):
+                    l0, l1 = self._axis_range(x[2], r, 2)
+                if k0 <= k1 and i0 <= i1 and j0 <= j1 and l0 <= l1:
+                    ti.atomic_min(self.box[0], k0)
+                    ti.atomic_max(self.box[1], k1)
+                    ti.atomic_min(self.box[2], i0)
+                    ti.atomic_max(self.box[3], i1)
+                    ti.atomic_min(self.box[4], j0)
+                    ti.atomic_max(self.box[5], j1)
+                    ti.atomic_min(self.box[6], l0)
+                    ti.atomic_max(self.box[7], l1)
+                    for k in range(k0, k1 + 1):
+                        if self._slab_active(win, c, k, s, ds):
+                            for i, j, l in ti.ndrange((i0, i1 + 1), (j0, j1 + 1), (l0, l1 + 1)):
+                                dx = o[0] + (i + 0.5) * h[0] - x[0]
+                                dy = o[1] + (j + 0.5) * h[1] - x[1]
+                                d2 = dx * dx + dy * dy
+                                if ti.static(not self._planar):
+                                    dz = o[2] + (l + 0.5) * h[2] - x[2]
+                                    d2 += dz * dz
+                                if d2 <= r2:
+                                    # Every writer stores 1: the race is benign.
+                                    self.scratch[k, i, j, l] = ti.u8(1)
+
+    @ti.kernel
+    def _add(self, sign: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32,
+             j1: ti.i32, l0: ti.i32, l1: ti.i32):
+        for k, i, j, l in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1), (l0, l1 + 1)):
+            # One thread per cell: a plain read-modify-write, no atomic needed.
+            c = ti.cast(self.count[k, i, j, l], ti.i32) + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
+            self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
+
+    @ti.kernel
+    def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32,
+               l0: ti.i32, l1: ti.i32):
+        for k, i, j, l in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1), (l0, l1 + 1)):
+            self.scratch[k, i, j, l] = ti.u8(0)
+
+    @ti.kernel
+    def _forbidden(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),
+                   out: ti.types.ndarray(ndim=3), own: ti.i32):
+        o = ti.static(self._origin)
+        h = ti.static(self._spacing)
+        shape = ti.static(self.grid.shape)
+        for c, k, v in ti.ndrange(verts.shape[0], self.slabs, verts.shape[1]):
+            if v < cnt[c]:
+                i = ti.min(ti.max(ti.cast(ti.floor((verts[c, v, 0] - o[0]) / h[0]), ti.i32), 0), shape[0] - 1)
+                j = ti.min(ti.max(ti.cast(ti.floor((verts[c, v, 1] - o[1]) / h[1]), ti.i32), 0), shape[1] - 1)
+                l = 0
+                if ti.static(not self._planar):
+                    l = ti.min(ti.max(ti.cast(ti.floor((verts[c, v, 2] - o[2]) / h[2]), ti.i32), 0), shape[2] - 1)
+                others = ti.cast(self.count[k, i, j, l], ti.i32)
+                if own:
+                    others -= ti.cast(self.scratch[k, i, j, l], ti.i32)
+                out[c, k, v] = ti.u8(1) if others > 0 else ti.u8(0)

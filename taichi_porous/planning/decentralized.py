@@ -1,0 +1,125 @@
+"""Decentralized planning: paper Algorithm 2 with information updates (paper section 8.2).
+
+Guarantee: each agent's family is a deterministic function of shared information (states at the
+last update, goals or goal candidates, deadlines, limits, map), so every agent computes every
+prediction set identically. Each agent picks a trajectory from its own family, which lies inside
+the prediction set the others computed for it, and avoids the others' prediction sets over the
+commit window [t_u, t_u + update_interval]: separation holds window by window whenever every agent
+finds a plan. Without updates the commit window is the whole horizon.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..scenario import Scenario
+from .result import PlanResult, assemble
+from .single import AgentState, Context, PlannerOptions, choose, family, goals_known_to_others, mark
+
+
+def _shared_family(ctx, agent, state, risk=None):
+    """Union over the goals the others know (eq. 7); the agent's own choices are the true-goal part."""
+    from .paths import Family
+
+    goals = goals_known_to_others(agent)
+    fams = [family(ctx, agent, state, g, i, risk) for i, g in enumerate(goals)]
+    shared = Family.concat(fams)
+    true_idx = next(i for i, g in enumerate(goals) if np.allclose(g, agent.goal))
+    own = shared.take(np.flatnonzero(shared.goal_index == true_idx)) if shared.size else shared
+    return shared, own
+
+
+def _others_risk(ctx, first_slab: int, gain: float) -> np.ndarray:
+    """Risk (nx, ny, nz) in [0, 1] from the others' prediction sets (count minus the scratch)."""
+    others = ctx.occupancy.count_numpy()[first_slab:] - ctx.occupancy.scratch_numpy()[first_slab:]
+    frac = (others > 0).mean(axis=0)
+    return np.clip(gain * frac, 0.0, 1.0).astype(np.float32)
+
+
+def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None) -> PlanResult:
+    ctx = Context.build(scenario, options)
+    agents = scenario.agents
+    step = scenario.time_step
+    horizon = scenario.horizon
+    if options.update_interval:
+        interval = max(step, round(options.update_interval / step) * step)
+        epochs = list(np.arange(0.0, horizon, interval))
+    else:
+        interval = None
+        epochs = [0.0]
+    states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in agents}
+    pieces: dict[str, list] = {a.id: [] for a in agents}
+    failures: list[dict] = []
+    say = progress or (lambda msg: None)
+
+    for e, t_u in enumerate(epochs):
+        t_end = t_u + interval if interval else horizon
+        active = [a for a in agents if not (states[a.id].arrived and scenario.after_arrival == "remove")]
+        for s in states.values():
+            s.time = t_u
+        # rounds of families; round r > 0 steers each agent's field by the others' round r-1 sets
+        shared, own = {}, {}
+        for r in range(max(1, options.rounds)):
+            risks = {}
+            if r > 0:
+                with ctx.timer.phase("prediction_sets"):
+                    for a in active:
+                        ctx.occupancy.clear_scratch()
+                        mark(ctx, a, states[a.id], shared[a.id])
+                        risks[a.id] = _others_risk(ctx, ctx.slabs.index(t_u), options.risk_gain)
+                    ctx.occupancy.clear_scratch()
+            for a in active:
+                say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round {r + 1}: field {a.id}")
+                shared[a.id], own[a.id] = _shared_family(ctx, a, states[a.id], risks.get(a.id))
+            with ctx.timer.phase("aggregation"):
+                ctx.occupancy.reset()
+                for a in active:
+                    ctx.occupancy.clear_scratch()
+                    mark(ctx, a, states[a.id], shared[a.id])
+                    ctx.occupancy.add_scratch(+1)
+                ctx.occupancy.clear_scratch()
+        commit_end_slab = ctx.slabs.index(t_end - 1e-9) + 1
+        choices = {}
+        for a in active:
+            st = states[a.id]
+            if st.arrived:
+                continue
+            say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s: speed profile {a.id}")
+            with ctx.timer.phase("prediction_sets"):
+                ctx.occupancy.clear_scratch()
+                mark(ctx, a, st, shared[a.id])
+                fam = own[a.id]
+                forbidden = (ctx.occupancy.forbidden(fam.vertices.astype(np.float32),
+                                                     np.full(fam.size, fam.vertices.shape[1], np.int32), True)
+                             if fam.size else np.zeros((0, ctx.slabs.count, 2), bool))
+                ctx.occupancy.clear_scratch()
+            if interval:
+                forbidden[:, commit_end_slab:] = False
+            choice, reason = choose(ctx, a, st, fam, forbidden)
+            if choice is None:
+                failures.append({"agent": a.id, "time": round(t_u, 6), "reason": reason})
+                continue
+            choices[a.id] = choice
+        if failures:
+            break
+        for a in active:
+            st = states[a.id]
+            if a.id not in choices:
+                continue
+            c = choices[a.id]
+            if interval and t_end < a.start_time:
+                continue  # not yet in the airspace: its state stays its start
+            stop = min(t_end, c.arrival_time) if interval else c.arrival_time
+            pieces[a.id].append((t_u, stop, c))
+            if c.arrival_time <= t_end + 1e-9:
+                st.arrived, st.arrived_at = True, c.arrival_time
+                st.position = ctx.planar_point(c.vertices[-1])
+            else:
+                st.position = c.positions(np.array([t_end]))[0]
+                st.heading = c.heading_at(t_end)
+        if all(states[a.id].arrived for a in agents):
+            break
+
+    unfinished = [a.id for a in agents if not states[a.id].arrived and not any(f["agent"] == a.id for f in failures)]
+    for aid in unfinished:
+        failures.append({"agent": aid, "time": horizon, "reason": "did not reach its goal by the horizon"})
+    return assemble(ctx, "decentralized", pieces, states, failures)

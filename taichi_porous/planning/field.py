@@ -1,0 +1,91 @@
+"""One agent's Darcy field and its candidate streamlines (DESIGN section 4, "Field").
+
+The medium: permeability from the static solid (already dilated by the clearance) and an optional
+risk field in [0, 1]; Dirichlet ``u = 1`` on a ball around the start (source) and ``u = 0`` on a ball
+around the goal (sink); streamlines of ``v = -kappa grad u`` seeded on the start ball, flux-weighted.
+This module is a thin planner-side composition of kernels; it knows nothing of other agents.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..grid import Grid
+from ..kernels import permeability as perm
+from ..kernels import poisson, streamlines
+
+
+@dataclass(frozen=True)
+class FieldOptions:
+    solver: str = "mgpcg"
+    tol: float = 1e-6
+    seeds: int = 64
+    ball_cells: float = 1.5  # Dirichlet ball radius in cells of the finest axis
+    kappa_solid: float = 1e-4
+    kappa_min: float = 1e-3
+    risk_power: float = 2.0
+
+
+@dataclass(frozen=True)
+class Field:
+    """u, kappa: (nx, ny, nz); dirichlet: int8 (nx, ny, nz), 1 start ball, 2 goal ball;
+    velocity: (nx, ny, nz, 3) Darcy velocity; lines: the traced streamlines."""
+
+    u: np.ndarray
+    kappa: np.ndarray
+    dirichlet: np.ndarray
+    velocity: np.ndarray
+    solve: poisson.SolveResult
+    lines: streamlines.Streamlines
+    ball_radius: float
+
+
+def ball_radius(grid: Grid, options: FieldOptions) -> float:
+    return options.ball_cells * min(grid.spacing[: grid.ndim])
+
+
+def dirichlet_mask(grid: Grid, start, goal, radius: float) -> np.ndarray:
+    """int8 (nx, ny, nz): 1 in cells whose centre is within ``radius`` of the start (always at least
+    the start's own cell), 2 likewise around the goal. Only a bounding box of cells is visited."""
+    mask = np.zeros(grid.shape, np.int8)
+    h = np.asarray(grid.spacing)
+    for value, p in ((1, start), (2, goal)):
+        p = np.asarray(p, float)
+        if grid.planar:
+            p = np.array([p[0], p[1], grid.z_plane])
+        lo = np.maximum(np.floor((p - radius - grid.lo) / h).astype(int), 0)
+        hi = np.minimum(np.ceil((p + radius - grid.lo) / h).astype(int) + 1, grid.shape)
+        axes = [grid.origin[a] + (np.arange(lo[a], hi[a]) + 0.5) * h[a] for a in range(3)]
+        cx, cy, cz = np.meshgrid(*axes, indexing="ij")
+        d2 = (cx - p[0]) ** 2 + (cy - p[1]) ** 2 + (0 if grid.planar else (cz - p[2]) ** 2)
+        box = mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        box[d2 <= radius**2] = value
+        mask[tuple(grid.cell_of(p))] = value
+    return mask
+
+
+def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float, risk=None,
+                options: FieldOptions = FieldOptions()) -> Field:
+    """Solve one source-sink Darcy problem and trace ``options.seeds`` streamlines.
+
+    solid: bool (nx, ny, nz); risk: float (nx, ny, nz) in [0, 1] or None; max_length: streamline
+    length cap (m), e.g. ``v_max * (T - t0)``.
+    """
+    r = ball_radius(grid, options)
+    kappa = perm.permeability(risk, solid, kappa_solid=options.kappa_solid, kappa_min=options.kappa_min,
+                              power=options.risk_power)
+    dirichlet = dirichlet_mask(grid, start, goal, r)
+    result = poisson.solver_for(grid).solve(kappa, dirichlet, method=options.solver, tol=options.tol)
+    velocity = streamlines.darcy_velocity(grid, result.u, kappa)
+    step = 0.5 * min(grid.spacing[: grid.ndim])
+    max_points = int(np.ceil(max_length / step)) + 8
+    start_pt = np.asarray(start, float)
+    goal_pt = np.asarray(goal, float)
+    if grid.planar:
+        start_pt = np.array([start_pt[0], start_pt[1], grid.z_plane])
+        goal_pt = np.array([goal_pt[0], goal_pt[1], grid.z_plane])
+    seeds = streamlines.seed_points(grid, velocity, start_pt, r, options.seeds)
+    tracer = streamlines.tracer_for(grid, max_points)
+    lines = tracer.trace(velocity, solid, seeds, goal_pt, r, step, max_length)
+    return Field(result.u, kappa, dirichlet, velocity, result, lines, r)

@@ -1,0 +1,76 @@
+"""Prediction sets over time slabs (DESIGN section 4, "Prediction set").
+
+For a candidate of length L flown from t0 (s) with deadline T (s) at speeds in [v_min, v_max], the
+arc lengths the UAV can occupy at time t are ``lo(t) = max(v_min (t - t0), L - v_max (T - t))`` to
+``hi(t) = min(v_max (t - t0), L)``, clipped to [0, L]. Both grow with t, so over slab
+[t_k, t_k+1] it stays within [lo(t_k), hi(t_k+1)]. The agent's prediction set for slab k is the
+union of those arcs over its family, dilated: the occupancy kernel marks it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .paths import Family
+
+
+@dataclass(frozen=True)
+class Slabs:
+    """Global time slabs: edges (K+1,) seconds from 0; every edge is a multiple of the time step."""
+
+    edges: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.edges) - 1
+
+    @property
+    def duration(self) -> float:
+        return float(self.edges[1] - self.edges[0])
+
+    @staticmethod
+    def cover(horizon: float, time_step: float, target_count: int = 64) -> "Slabs":
+        steps = max(1, int(np.ceil(horizon / target_count / time_step - 1e-9)))
+        dt = steps * time_step
+        k = int(np.ceil(horizon / dt - 1e-9))
+        return Slabs(np.arange(k + 1) * dt)
+
+    def index(self, t: float) -> int:
+        """Slab containing time t (the last one for t at or past the end)."""
+        return int(np.clip(np.searchsorted(self.edges, t, side="right") - 1, 0, self.count - 1))
+
+    def nodes(self, t0: float, deadline: float):
+        """Time nodes for a speed profile from t0 to the deadline: t0, the edges strictly between,
+        the deadline; and the slab of each step. Returns (node_times (M+1,), slab_of_step (M,))."""
+        inner = self.edges[(self.edges > t0 + 1e-9) & (self.edges < deadline - 1e-9)]
+        times = np.concatenate([[t0], inner, [deadline]])
+        slab = np.array([self.index(0.5 * (a + b)) for a, b in zip(times[:-1], times[1:])], np.int32)
+        return times, slab
+
+
+def windows(family: Family, slabs: Slabs, t0: float, deadline: float, v_min: float, v_max: float,
+            after_arrival: str = "hold") -> np.ndarray:
+    """(C, K, 2) float32 arc windows [lo, hi] per candidate and slab; lo > hi marks an empty window
+    (before t0, or after the deadline for a UAV that leaves on arrival)."""
+    L = family.length[:, None]
+    ta = np.maximum(slabs.edges[:-1], t0)[None, :]
+    tb = np.maximum(slabs.edges[1:], t0)[None, :]
+    lo = np.clip(np.maximum(v_min * (ta - t0), L - v_max * (deadline - ta)), 0, L)
+    hi = np.clip(np.minimum(v_max * (tb - t0), L), 0, L)
+    empty = (slabs.edges[1:] <= t0)[None, :].repeat(len(L), 0)
+    if after_arrival == "remove":
+        empty |= (slabs.edges[:-1] >= deadline)[None, :]
+    lo = np.where(empty, 1.0, lo)
+    hi = np.where(empty, 0.0, hi)
+    return np.stack([lo, hi], axis=-1).astype(np.float32)
+
+
+def mark_radius(separation: float, arc_step: float, v_max: float, omega_max: float, time_step: float) -> float:
+    """Dilation radius (m) of every prediction set so that a UAV centre in an unmarked cell is at
+    least ``separation`` from the set, for continuous motion: vertex spacing on both sides
+    (arc_step/2 each) and the chord sagitta of linear motion between samples on both sides
+    (curvature <= omega_max / v_max over a chord <= v_max time_step: v_max omega dt^2 / 8, doubled
+    for safety)."""
+    sagitta = v_max * omega_max * time_step**2 / 8.0
+    return float(separation + arc_step + 4.0 * sagitta)

@@ -1,0 +1,52 @@
+"""A planner's output: trajectories sampled on the scenario's time step, metrics, failures."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..io.plan import AgentPlan, Plan
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    plan: Plan
+    phases: dict  # phase name -> wall seconds
+
+
+def time_base(horizon: float, step: float) -> np.ndarray:
+    n = int(np.ceil(horizon / step - 1e-9))
+    return np.round(np.arange(n + 1) * step, 9)
+
+
+def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> PlanResult:
+    """Sample each agent's pieces (t_from, t_to, Choice) on the common time base."""
+    scn = ctx.scenario
+    t = time_base(scn.horizon, scn.time_step)
+    agents = []
+    for a in scn.agents:
+        pos = np.full((len(t), 3), np.nan)
+        for t_from, t_to, choice in pieces[a.id]:
+            sel = (t >= t_from - 1e-9) & (t <= t_to + 1e-9)
+            pos[sel] = choice.positions(t[sel])
+        st = states[a.id]
+        if st.arrived:
+            after = t > st.arrived_at + 1e-9
+            pos[after] = np.nan if scn.after_arrival == "remove" else ctx.planar_point(pieces[a.id][-1][2].vertices[-1])
+        if ctx.grid.planar:
+            pos[:, 2] = np.where(np.isfinite(pos[:, 0]), scn.domain.min[2], np.nan)
+        seg = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+        agents.append(AgentPlan(a.id, pos, st.arrived_at if st.arrived else None, float(np.nansum(seg))))
+    metrics = {
+        "total_length": float(sum(a.length for a in agents)),
+        "compute_seconds": float(sum(ctx.timer.seconds.values())),
+        "phases": {k: round(v, 4) for k, v in ctx.timer.seconds.items()},
+        "solver": {"solves": len(ctx.solver_iterations),
+                   "iterations": int(max(ctx.solver_iterations, default=0)),
+                   "residual": float(max(ctx.solver_residuals, default=0.0))},
+        "slabs": ctx.slabs.count, "slab_seconds": ctx.slabs.duration,
+        "prediction_radius": ctx.radius,
+    }
+    status = "infeasible" if failures else "solved"
+    plan = Plan(scn.name, method, status, t, tuple(agents), tuple(failures), metrics, {})
+    return PlanResult(plan, dict(ctx.timer.seconds))

@@ -1,0 +1,173 @@
+"""The single-agent step shared by every planner (DESIGN section 4, "Coordination"): an agent's
+candidate family from its Darcy field, its prediction set, and the best candidate + speed profile
+against a set of forbidden (slab, cell) pairs. Planners differ only in what they mark forbidden.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import obstacles
+from ..grid import Grid
+from ..kernels import occupancy as occ
+from ..kernels import speed_profile as sp
+from ..runtime import Timer
+from ..scenario import Agent, Scenario
+from .field import FieldOptions, solve_field
+from .paths import Family, build_family
+from .prediction import Slabs, mark_radius, windows
+
+
+@dataclass(frozen=True)
+class PlannerOptions:
+    field: FieldOptions = FieldOptions()
+    family_slack: float = 0.25  # family = candidates no longer than (1 + slack) x the shortest
+    max_candidates: int = 24
+    slab_count: int = 64  # target number of time slabs over the horizon
+    update_interval: float | None = None  # s; None: one prediction-set computation at t = 0
+    rounds: int = 2  # family rounds: round r steers by the others' prediction sets of round r - 1
+    risk_gain: float = 3.0
+
+
+@dataclass
+class AgentState:
+    """Where an agent is at the start of an epoch (shared information at an update)."""
+
+    position: np.ndarray  # (3,) m
+    time: float  # s
+    heading: np.ndarray | None = None  # (3,) unit, None at the very start
+    arrived: bool = False
+    arrived_at: float | None = None
+
+
+@dataclass(frozen=True)
+class Choice:
+    """One agent's pick: the candidate (P, 3) with its arc step, and the speed profile nodes."""
+
+    vertices: np.ndarray
+    arc_step: float
+    length: float
+    node_times: np.ndarray
+    node_index: np.ndarray
+    arrival_time: float
+
+    def positions(self, times: np.ndarray) -> np.ndarray:
+        return sp.positions_at(self.vertices, self.arc_step, self.node_times, self.node_index,
+                               self.arrival_time, times)
+
+    def heading_at(self, t: float) -> np.ndarray:
+        """Unit tangent of the polyline where the UAV is at time t."""
+        p = self.positions(np.array([t - 1e-6, t]))
+        d = p[1] - p[0]
+        n = np.linalg.norm(d)
+        if n < 1e-12:
+            d = self.vertices[-1] - self.vertices[-2]
+            n = np.linalg.norm(d)
+        return d / max(n, 1e-12)
+
+
+@dataclass
+class Context:
+    """Everything shared by all agents of one planning run; arrays are allocated once."""
+
+    scenario: Scenario
+    options: PlannerOptions
+    grid: Grid
+    solid: np.ndarray  # bool (nx, ny, nz): obstacles dilated by clearance + vertex margin
+    slabs: Slabs
+    arc_step: float  # target vertex spacing (m)
+    radius: float  # prediction-set dilation (m)
+    occupancy: occ.Occupancy
+    timer: Timer = field(default_factory=Timer)
+    solver_iterations: list = field(default_factory=list)
+    solver_residuals: list = field(default_factory=list)
+
+    @staticmethod
+    def build(scenario: Scenario, options: PlannerOptions) -> "Context":
+        grid = scenario.grid
+        arc_step = 0.5 * min(grid.spacing[: grid.ndim])
+        timer = Timer()
+        with timer.phase("rasterize"):
+            # pad by half a vertex spacing (points between vertices) plus the chord sagitta
+            sag = max(a.v_max * a.omega_max for a in scenario.agents) * scenario.time_step**2 / 4.0
+            solid = obstacles.solid_mask(scenario, grid, extra_radius=0.5 * arc_step + sag)
+        slabs = Slabs.cover(scenario.horizon, scenario.time_step, options.slab_count)
+        radius = max(mark_radius(scenario.separation, arc_step, a.v_max, a.omega_max, scenario.time_step)
+                     for a in scenario.agents)
+        with timer.phase("allocate"):
+            occupancy = occ.Occupancy(grid, slabs.count)
+        return Context(scenario, options, grid, solid, slabs, arc_step, radius, occupancy, timer)
+
+    def planar_point(self, p) -> np.ndarray:
+        p = np.asarray(p, float).copy()
+        if self.grid.planar:
+            p[2] = self.grid.z_plane
+        return p
+
+
+def goals_known_to_others(agent: Agent) -> list:
+    """The goals the others plan this agent's prediction set over (paper eq. 7)."""
+    return list(agent.goal_candidates) if agent.goal_candidates else [agent.goal]
+
+
+def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int = 0, risk=None) -> Family:
+    """Candidate family of ``agent`` from ``state`` to ``goal``: a deterministic function of shared
+    information (state, goal, deadline, limits, map, and the risk field)."""
+    if state.arrived:
+        return Family.stationary(state.position)
+    o = ctx.options
+    t0 = max(state.time, agent.start_time)
+    max_length = agent.v_max * (agent.arrival_time - t0)
+    start = ctx.planar_point(state.position)
+    goal = ctx.planar_point(goal)
+    if max_length <= 0:
+        return Family.empty()
+    with ctx.timer.phase("fields"):
+        f = solve_field(ctx.grid, ctx.solid, start, goal, max_length=max_length, risk=risk, options=o.field)
+    ctx.solver_iterations.append(f.solve.iterations)
+    ctx.solver_residuals.append(f.solve.relres)
+    with ctx.timer.phase("candidates"):
+        slope_max = None if ctx.grid.planar or agent.climb_max is None else min(1.0, agent.climb_max / agent.v_max)
+        fam = build_family(ctx.grid, ctx.solid, f.lines.points.astype(float), f.lines.status == 1, start, goal,
+                           arc_step=ctx.arc_step, curvature_max=agent.omega_max / agent.v_max,
+                           slope_max=slope_max, max_length=max_length, slack=o.family_slack,
+                           max_candidates=o.max_candidates, heading=state.heading, goal_index=goal_index)
+    return fam
+
+
+def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
+    """Mark the agent's prediction set for ``fam`` into the occupancy scratch."""
+    if fam.size == 0:
+        return
+    t0 = max(state.time, agent.start_time)
+    win = windows(fam, ctx.slabs, t0, agent.arrival_time if not state.arrived else t0, agent.v_min, agent.v_max,
+                  ctx.scenario.after_arrival)
+    p = fam.vertices.shape[1]
+    arc = (fam.arc_step[:, None] * np.arange(p)[None, :]).astype(np.float32)
+    ctx.occupancy.mark(fam.vertices.astype(np.float32), np.full(fam.size, p, np.int32), arc, win, ctx.radius)
+
+
+def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden: np.ndarray):
+    """Best candidate (shortest, then earliest arrival) of ``fam`` under ``forbidden`` (C, K, P).
+
+    Returns (Choice | None, reason | None); the reason states the failed condition of paper
+    Theorem 2 (own prediction set empty, or covered by the others' at a slab)."""
+    t0 = max(state.time, agent.start_time)
+    if fam.size == 0:
+        return None, "own prediction set is empty: no streamline from start to goal is feasible"
+    times, slab_of_step = ctx.slabs.nodes(t0, agent.arrival_time)
+    p = fam.vertices.shape[1]
+    lo_stretch, hi_stretch = fam.stretch()
+    with ctx.timer.phase("speed_profiles"):
+        prof = sp.speed_profiles(forbidden, np.full(fam.size, p, np.int32), fam.arc_step.astype(np.float32),
+                                 times, slab_of_step, agent.v_min / lo_stretch, agent.v_max / hi_stretch,
+                                 hold=ctx.scenario.after_arrival == "hold")
+        best = sp.best(prof, fam.length)
+    if best < 0:
+        blocked = prof.first_blocked[prof.first_blocked >= 0]
+        step = int(blocked.max()) if blocked.size else 0
+        t = float(times[min(step, len(times) - 1)])
+        return None, f"own prediction set covered by the others' at t={t:.2f}s (slab {int(slab_of_step[min(step, len(slab_of_step) - 1)])})"
+    return Choice(fam.vertices[best], float(fam.arc_step[best]), float(fam.length[best]), times,
+                  prof.node_index[best], float(prof.arrival_time[best])), None

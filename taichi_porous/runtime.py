@@ -1,0 +1,124 @@
+"""The one place that initialises Taichi.
+
+``init(arch="auto")`` picks CUDA when a CUDA device is present, else the CPU. The arch may also
+come from the environment variable ``TAICHI_POROUS_ARCH`` (auto|cpu|cuda|vulkan) and the float
+precision from ``TAICHI_POROUS_PRECISION`` (f32|f64). The offline cache stays on, so a kernel is
+compiled once per machine; ``compile_seconds`` of a timed call is its first-call overhead.
+
+Taichi calls must come from the thread that ran ``init``; worker processes must be spawned, never
+forked after ``init``.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass
+
+import taichi as ti
+
+ARCHES = ("auto", "cpu", "cuda", "vulkan")
+PRECISIONS = ("f32", "f64")
+
+
+@dataclass(frozen=True)
+class RuntimeInfo:
+    """What ``init`` chose. ``arch`` is Taichi's name of the backend (x64, arm64, cuda, vulkan)."""
+
+    arch: str
+    precision: str
+    threads: int
+    init_seconds: float
+
+
+_info: RuntimeInfo | None = None
+_thread: int | None = None
+
+
+def _cuda_present() -> bool:
+    try:
+        return bool(ti.lang.misc.is_arch_supported(ti.cuda))
+    except Exception:  # noqa: BLE001 - any probe failure means no usable CUDA
+        return False
+
+
+def init(arch: str | None = None, precision: str | None = None, threads: int | None = None) -> RuntimeInfo:
+    """Initialise Taichi once; later calls return the first choice (and refuse a conflicting one)."""
+    global _info, _thread
+    arch = (arch or os.environ.get("TAICHI_POROUS_ARCH") or "auto").lower()
+    precision = (precision or os.environ.get("TAICHI_POROUS_PRECISION") or "f32").lower()
+    if arch not in ARCHES:
+        raise ValueError(f"arch {arch!r}: expected one of {', '.join(ARCHES)}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    if _info is not None:
+        return _info
+    if arch == "auto":
+        target = ti.cuda if _cuda_present() else ti.cpu
+    else:
+        target = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[arch]
+    kwargs = dict(
+        arch=target,
+        default_fp=ti.f64 if precision == "f64" else ti.f32,
+        default_ip=ti.i32,
+        offline_cache=True,
+        random_seed=0,
+        log_level=ti.WARN,
+        kernel_profiler=os.environ.get("TAICHI_POROUS_PROFILE") == "1",
+    )
+    if threads:
+        kwargs["cpu_max_num_threads"] = int(threads)
+    t0 = time.perf_counter()
+    ti.init(**kwargs)
+    chosen = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+    if arch != "auto" and arch != "cpu" and chosen != arch:
+        raise RuntimeError(f"arch {arch!r} requested but Taichi fell back to {chosen!r}")
+    _info = RuntimeInfo(chosen, precision, int(threads or os.cpu_count() or 1), time.perf_counter() - t0)
+    _thread = threading.get_ident()
+    return _info
+
+
+def ensure() -> RuntimeInfo:
+    """``init()`` with defaults unless already initialised; checks the calling thread."""
+    if _info is None:
+        return init()
+    if threading.get_ident() != _thread:
+        raise RuntimeError("Taichi must be called from the thread that initialised it")
+    return _info
+
+
+def real_dtype():
+    """Taichi float type of the chosen precision."""
+    return ti.f64 if ensure().precision == "f64" else ti.f32
+
+
+def np_real():
+    """numpy float type of the chosen precision."""
+    import numpy as np
+
+    return np.float64 if ensure().precision == "f64" else np.float32
+
+
+def sync() -> None:
+    """Wait for queued kernels (needed before timing on GPU)."""
+    ti.sync()
+
+
+class Timer:
+    """Accumulates wall seconds per named phase, for summaries and ``profile``."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def phase(self, name: str):
+        timer = self
+
+        class _Phase:
+            def __enter__(self_inner):
+                self_inner.t0 = time.perf_counter()
+
+            def __exit__(self_inner, *exc):
+                ti.sync()
+                timer.seconds[name] = timer.seconds.get(name, 0.0) + time.perf_counter() - self_inner.t0
+
+        return _Phase()

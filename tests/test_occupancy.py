@@ -1,0 +1,210 @@
+"""Occupancy kernel against a brute-force numpy evaluation of the marking rule."""
+import numpy as np
+import pytest
+
+from taichi_porous import runtime
+from taichi_porous.grid import Grid
+
+runtime.ensure()
+from taichi_porous.kernels.occupancy import Occupancy  # noqa: E402
+
+K = 4
+
+
+def _grid(planar: bool) -> Grid:
+    # Anisotropic spacing on purpose (hx != hy != hz).
+    if planar:
+        return Grid.from_bounds((-1.0, 2.0, 5.0), (11.0, 9.0, 5.0), cells=(16, 10, 1))
+    return Grid.from_bounds((-1.0, 2.0, 0.0), (11.0, 9.0, 4.0), cells=(12, 9, 7))
+
+
+def _agent(rng, grid: Grid, n_cand: int = 3, p: int = 9):
+    """Random candidate family: uniform-spacing polylines (NaN-padded), monotone windows."""
+    lo, hi = grid.lo, grid.hi
+    verts = np.full((n_cand, p, 3), np.nan, np.float32)
+    arc = np.full((n_cand, p), np.nan, np.float32)
+    count = rng.integers(1, p + 1, size=n_cand).astype(np.int32)
+    count[0] = p
+    windows = np.empty((n_cand, K, 2), np.float32)
+    for c in range(n_cand):
+        n = count[c]
+        ds = rng.uniform(0.4, 1.2)
+        step = rng.normal(size=(n, 3))
+        step /= np.linalg.norm(step, axis=1, keepdims=True)
+        if grid.planar:
+            step[:, 2] = 0.0
+            step /= np.linalg.norm(step, axis=1, keepdims=True)
+        # Start may lie a little outside the grid: marks must clip, not wrap.
+        start = rng.uniform(lo - 1.0, hi + 1.0)
+        if grid.planar:
+            start[2] = grid.z_plane
+        pts = start + np.concatenate([[np.zeros(3)], np.cumsum(step[1:] * ds, axis=0)])
+        verts[c, :n] = pts
+        arc[c, :n] = np.arange(n) * ds
+        length = (n - 1) * ds
+        a = np.sort(rng.uniform(-0.2 * length, 1.1 * length, size=K))
+        b = np.sort(rng.uniform(-0.2 * length, 1.1 * length, size=K))
+        windows[c, :, 0] = np.minimum(a, b) + rng.uniform(0, 0.3)
+        windows[c, :, 1] = np.maximum(a, b)
+        windows[c, rng.integers(K)] = (1.0, -1.0)  # one empty slab
+    return verts, count, arc, windows
+
+
+def _brute_marks(grid: Grid, verts, count, arc, windows, radius) -> np.ndarray:
+    """(K, nx, ny, nz) bool: the documented rule, evaluated cell x vertex in float64."""
+    centres = grid.centers().reshape(-1, 3)
+    reach = radius + grid.half_diagonal
+    out = np.zeros((K, grid.cells), bool)
+    for c in range(verts.shape[0]):
+        n = count[c]
+        if n == 0:
+            continue
+        ds = (float(arc[c, n - 1]) - float(arc[c, 0])) / (n - 1) if n > 1 else 0.0
+        x = verts[c, :n].astype(np.float64)
+        d = centres[:, None, :] - x[None, :, :]
+        if grid.planar:
+            d = d[..., :2]
+        near = np.sqrt((d * d).sum(-1)) <= reach  # (cells, n)
+        s = arc[c, :n].astype(np.float64)
+        lo = windows[c, :, 0].astype(np.float64)
+        hi = windows[c, :, 1].astype(np.float64)
+        active = (lo <= hi)[None, :] & (s[:, None] >= lo - ds) & (s[:, None] <= hi + ds)  # (n, K)
+        out |= (near.astype(np.int64) @ active.astype(np.int64) > 0).T
+    return out.reshape(K, *grid.shape)
+
+
+@pytest.mark.parametrize("planar", [True, False])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mark_equals_brute_force(planar, seed):
+    rng = np.random.default_rng(seed)
+    grid = _grid(planar)
+    occ = Occupancy(grid, K)
+    verts, count, arc, windows = _agent(rng, grid)
+    radius = rng.uniform(0.0, 1.5)
+    occ.mark(verts, count, arc, windows, radius)
+    expected = _brute_marks(grid, verts, count, arc, windows, radius)
+    got = occ.scratch_numpy()
+    assert expected.any() and not expected.all()
+    np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("planar", [True, False])
+def test_mark_is_conservative(planar):
+    """Any point within ``radius`` of an active vertex lies in a marked cell."""
+    rng = np.random.default_rng(7)
+    grid = _grid(planar)
+    occ = Occupancy(grid, K)
+    verts, count, arc, windows = _agent(rng, grid)
+    radius = 0.8
+    occ.mark(verts, count, arc, windows, radius)
+    marks = occ.scratch_numpy()
+    checked = 0
+    for c in range(verts.shape[0]):
+        n = count[c]
+        ds = arc[c, n - 1] / (n - 1) if n > 1 else 0.0
+        for k in range(K):
+            lo, hi = windows[c, k]
+            if lo > hi:
+                continue
+            sel = (arc[c, :n] >= lo - ds) & (arc[c, :n] <= hi + ds)
+            for x in verts[c, :n][sel]:
+                off = rng.normal(size=(64, 3))
+                if planar:
+                    off[:, 2] = 0.0
+                off *= radius * rng.uniform(0, 1, size=(64, 1)) / np.linalg.norm(off, axis=1, keepdims=True)
+                pts = x + off
+                pts = pts[grid.contains(pts)]
+                idx = grid.cell_of(pts)
+                assert marks[k, idx[:, 0], idx[:, 1], idx[:, 2]].all()
+                checked += len(pts)
+    assert checked > 100
+
+
+def test_count_is_sum_of_scratches_and_remove():
+    rng = np.random.default_rng(3)
+    grid = _grid(False)
+    occ = Occupancy(grid, K)
+    agents = [_agent(rng, grid) for _ in range(4)]
+    radius = 0.6
+    scratches = []
+    for a in agents:
+        occ.mark(*a, radius)
+        scratches.append(occ.scratch_numpy())
+        occ.add_scratch()
+    total = np.sum(scratches, axis=0)
+    assert total.max() >= 2  # the agents overlap somewhere
+    np.testing.assert_array_equal(occ.count_numpy(), total)
+    occ.mark(*agents[1], radius)  # recompute agent 1's set and take it out
+    occ.add_scratch(-1)
+    np.testing.assert_array_equal(occ.count_numpy(), total - scratches[1])
+    occ.clear_scratch()
+    assert not occ.scratch_numpy().any()
+    occ.reset()
+    assert not occ.count_numpy().any()
+
+
+def test_mark_clears_unless_accumulate():
+    rng = np.random.default_rng(4)
+    grid = _grid(True)
+    occ = Occupancy(grid, K)
+    a, b = _agent(rng, grid), _agent(rng, grid)
+    occ.mark(*a, 0.5)
+    sa = occ.scratch_numpy()
+    occ.mark(*b, 0.5)
+    sb = occ.scratch_numpy()
+    occ.mark(*a, 0.5, accumulate=True)
+    np.testing.assert_array_equal(occ.scratch_numpy(), sa | sb)
+    occ.mark(*a, 0.5)
+    np.testing.assert_array_equal(occ.scratch_numpy(), sa)
+
+
+@pytest.mark.parametrize("planar", [True, False])
+def test_forbidden_excludes_own_marks(planar):
+    rng = np.random.default_rng(5)
+    grid = _grid(planar)
+    occ = Occupancy(grid, K)
+    agents = [_agent(rng, grid) for _ in range(3)]
+    radius = 1.0
+    marks = []
+    for a in agents:
+        occ.mark(*a, radius)
+        marks.append(occ.scratch_numpy())
+        occ.add_scratch()
+    total = np.sum(marks, axis=0)
+    for i, (verts, count, arc, windows) in enumerate(agents):
+        occ.mark(verts, count, arc, windows, radius)
+        got = occ.forbidden(verts, count, own=True)
+        others = total - marks[i]
+        used = np.arange(verts.shape[1])[None, :] < count[:, None]
+        idx = grid.cell_of(np.where(used[..., None], verts, 0.0))  # (C, P, 3)
+        expected = others[:, idx[..., 0], idx[..., 1], idx[..., 2]].transpose(1, 0, 2) > 0  # (C, K, P)
+        expected &= used[:, None, :]
+        assert got.dtype == bool and got.shape == expected.shape
+        np.testing.assert_array_equal(got, expected)
+        # Its own marks are on its own vertices wherever a window is active: own=False sees them.
+        blind = occ.forbidden(verts, count, own=False)
+        assert (blind >= got).all() and blind.sum() > got.sum()
+
+
+def test_memory_and_overflow_guard():
+    grid = _grid(True)
+    occ = Occupancy(grid, K)
+    assert occ.memory_bytes() == K * grid.cells * (2 + 1) + 32
+    assert Occupancy(grid, K, count_dtype="int32").memory_bytes() == K * grid.cells * (4 + 1) + 32
+    occ._added = occ.max_agents  # as if 32767 agents were in: one more must be refused
+    with pytest.raises(OverflowError):
+        occ.add_scratch()
+
+
+def test_rejects_bad_shapes():
+    grid = _grid(True)
+    occ = Occupancy(grid, K)
+    verts, count, arc, windows = _agent(np.random.default_rng(0), grid)
+    with pytest.raises(ValueError):
+        occ.mark(verts, count, arc, windows[:, :2], 1.0)
+    with pytest.raises(ValueError):
+        occ.mark(verts[..., :2], count, arc, windows, 1.0)
+    with pytest.raises(ValueError):
+        occ.mark(verts, count, arc, windows, -1.0)
+    with pytest.raises(ValueError):
+        occ.forbidden(verts, count + 100, own=True)

@@ -1,0 +1,65 @@
+"""Candidate paths: arc-length resampling, curvature smoothing, de-duplication (numpy only)."""
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from taichi_porous.planning import paths
+
+
+def _zigzag(c=4, s=40, seed=0):
+    rng = np.random.default_rng(seed)
+    x = np.linspace(0, 4, s)
+    y = rng.normal(0, 0.15, (c, s)).cumsum(axis=1) * 0.3
+    z = np.zeros((c, s))
+    return np.stack([np.broadcast_to(x, (c, s)), y, z], axis=-1)
+
+
+def test_resample_is_uniform_and_keeps_endpoints():
+    v = _zigzag()
+    v[1, 30:] = np.nan  # NaN padding: a shorter line
+    out = paths.resample(v, 101)
+    assert np.allclose(out[:, 0], v[:, 0])
+    # on a smooth curve (circle arcs of different radii) resampled chords are equal
+    a = np.linspace(0, 2.0, 37)
+    arcs = np.stack([np.stack([r * np.cos(a), r * np.sin(a), 0 * a], -1) for r in (1.0, 2.0, 3.0)])
+    arcs[0, 20:] = np.nan
+    seg = np.linalg.norm(np.diff(paths.resample(arcs, 201), axis=1), axis=-1)
+    assert np.allclose(seg, seg[:, :1], rtol=2e-3)
+    assert np.allclose(out[:, 0], v[:, 0])
+    assert np.allclose(out[1, -1], v[1, 29])
+    assert np.allclose(out[0, -1], v[0, -1])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.5, 3.0))
+def test_smoothing_reaches_curvature_limit(seed, kmax):
+    v = paths.resample(_zigzag(seed=seed), 120)
+    out, ok = paths.smooth(v, kmax, None)
+    k = paths.turn_curvature(out)
+    assert np.all(k[ok] <= kmax * 1.0 + 1e-9)
+    assert np.allclose(out[:, 0], v[:, 0]) and np.allclose(out[:, -1], v[:, -1])
+
+
+def test_smoothing_fixes_initial_heading():
+    v = paths.resample(_zigzag(c=2), 150)
+    h = np.array([0.0, 1.0, 0.0])
+    out, ok = paths.smooth(v, 1.0, None, heading=h)
+    d = out[:, 1] - out[:, 0]
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    assert np.allclose(d[ok], h, atol=1e-6)
+
+
+def test_slope_limit_in_3d():
+    v = _zigzag(c=3)
+    v[..., 2] = np.linspace(0, 1.0, v.shape[1])[None, :] + 0.2 * np.sin(np.linspace(0, 20, v.shape[1]))
+    v = paths.resample(v, 120)
+    out, ok = paths.smooth(v, 5.0, 0.5, iterations=4000)
+    assert ok.any()
+    assert np.all(paths.slope(out[ok]) <= 0.5)
+
+
+def test_dedupe_drops_near_copies_keeps_shortest():
+    v = paths.resample(_zigzag(c=3), 50)
+    copies = np.concatenate([v, v + 1e-3])
+    length = np.nanmax(paths.arc_lengths(copies), axis=1)
+    kept = paths.dedupe(copies, length, tol=0.01)
+    assert len(kept) == 3
