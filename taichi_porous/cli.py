@@ -111,31 +111,28 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
                f"arch {info.arch}; total {time.perf_counter() - t0:.2f} s -> {out}")
 
 
-def _planner_options(seeds, update_interval, slack):
+def _planner_options(seeds, update_interval, slack, inspect=False):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
-    return PlannerOptions(field=FieldOptions(seeds=seeds), update_interval=update_interval, family_slack=slack)
+    return PlannerOptions(field=FieldOptions(seeds=seeds), update_interval=update_interval, family_slack=slack,
+                          inspect=inspect)
 
 
-def run_plan(s, method, options, progress=None):
-    """Plan with ``method`` and verify; returns (Plan, verify Report)."""
+def run_plan(s, method, options, progress=None, priority_order=None):
+    """Plan with ``method`` and verify; returns (Plan, verify Report, Inspection | None)."""
     from dataclasses import replace
+    from functools import partial
+
+    from importlib import import_module
 
     from . import __version__, runtime, verify
-    from .planning import decentralized
 
-    planners = {"decentralized": decentralized.plan}
-    try:
-        from .planning import centralized, sequential  # noqa: F401
-
-        planners.update(centralized=centralized.plan, sequential=sequential.plan)
-    except ImportError:
-        pass
-    if method not in planners:
-        raise InputError("<command line>", "--method", method, f"one of {', '.join(planners)}")
+    planner = import_module(f"taichi_porous.planning.{method}").plan
+    if method == "sequential":
+        planner = partial(planner, order=priority_order)
     t0 = time.perf_counter()
-    result = planners[method](s, options, progress=progress)
+    result = planner(s, options, progress=progress)
     wall = time.perf_counter() - t0
     plan = result.plan
     report = verify.verify(s, json.loads(json.dumps(plan.to_dict())))
@@ -155,7 +152,8 @@ def run_plan(s, method, options, progress=None):
 
     info = runtime.ensure()
     software = {"taichi_porous": __version__, "taichi": ".".join(map(str, taichi.__version__)), "arch": info.arch}
-    return replace(plan, status=status, failures=tuple(failures), metrics=metrics, software=software), report
+    return replace(plan, status=status, failures=tuple(failures), metrics=metrics, software=software), report, \
+        result.inspection
 
 
 def _summary(plan, report) -> str:
@@ -182,23 +180,33 @@ def _summary(plan, report) -> str:
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Seconds between information updates (decentralized).")
 @click.option("--seeds", type=click.IntRange(4, 100000), default=64, show_default=True)
-@click.option("--family-slack", type=click.FloatRange(0, 10), default=0.25, show_default=True)
+@click.option("--family-slack", type=click.FloatRange(0, 10), default=0.1, show_default=True)
+@click.option("--priority-order", default=None, help="Sequential: comma-separated agent ids, highest first.")
+@click.option("--rerun", "rrd_path", type=click.Path(dir_okay=False), default=None, help="Write a rerun recording.")
+@click.option("--png", "png_path", type=click.Path(dir_okay=False), default=None, help="Write a PNG summary.")
+@click.option("--data-dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="Folder that mesh and map paths resolve in (default: the scenario's).")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
-def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, quiet, arch, precision):
+def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, rrd_path,
+         png_path, data_dir, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
-    s = _load(scenario_path)
+    s = _load(scenario_path, data_dir)
     _init(arch, precision)
+    from .io import export
     from .io import plan as plan_io
 
     progress = None if quiet else _progress()
-    p, report = run_plan(s, method, _planner_options(seeds, update_interval, family_slack), progress)
+    order = priority_order.split(",") if priority_order else None
+    options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path))
+    p, report, inspection = run_plan(s, method, options, progress, order)
     if progress:
         progress.done()
     plan_io.write(p, out)
     if csv_path:
-        plan_io.write_csv(p, csv_path)
+        export.write_csv(p, csv_path)
+    _pictures(s, p, inspection, rrd_path, png_path)
     click.echo(_summary(p, report))
     if p.status != "solved":
         sys.exit(3)
@@ -221,6 +229,58 @@ class _progress:
     def done(self):
         if self.tty:
             click.echo("\r" + " " * 100 + "\r", err=True, nl=False)
+
+
+def _pictures(s, p, inspection, rrd_path=None, png_path=None):
+    if rrd_path:
+        from .viz import recording
+
+        recording.record(s, p, inspection, path=rrd_path)
+    if png_path:
+        from .viz import picture
+
+        picture.picture(s, p, png_path, inspection)
+
+
+@main.command()
+@click.argument("plan_path", metavar="PLAN")
+@click.option("--scenario", "scenario_path", required=True, help="The plan's scenario file.")
+@click.option("--rrd", type=click.Path(dir_okay=False), default=None, help="Recording to write (default PLAN.rrd).")
+@click.option("--spawn", is_flag=True, help="Open the rerun viewer.")
+def view(plan_path, scenario_path, rrd, spawn):
+    """Write a rerun recording of a plan (or stream it to a spawned viewer)."""
+    from .viz import recording
+
+    out = recording.view(plan_path, scenario_path, rrd=rrd, spawn=spawn)
+    if out:
+        click.echo(f"wrote {out}")
+
+
+@main.command(name="export")
+@click.argument("plan_path", metavar="PLAN")
+@click.option("--format", "fmt", type=click.Choice(["csv", "qgc-plan", "wpl"]), required=True)
+@click.option("--out", required=True, type=click.Path(), help="File (with --agent) or folder.")
+@click.option("--agent", default=None, help="One agent's mission only.")
+@click.option("--scenario", "scenario_path", default=None, help="Scenario (for its geo_origin and geofence).")
+@click.option("--geo-origin", default=None, help="lat,lon,alt of the local origin (deg, deg, m).")
+@click.option("--tolerance", type=click.FloatRange(0, min_open=True), default=0.5, show_default=True,
+              help="Waypoint thinning tolerance (m).")
+def export_cmd(plan_path, fmt, out, agent, scenario_path, geo_origin, tolerance):
+    """Export trajectories: CSV, QGroundControl .plan, or QGC WPL 110 waypoints."""
+    from .io import export
+    from .io import plan as plan_io
+
+    p = plan_io.read(plan_path)
+    s = _load(scenario_path) if scenario_path else None
+    origin = None
+    if geo_origin:
+        try:
+            origin = tuple(float(v) for v in geo_origin.split(","))
+            assert len(origin) == 3
+        except (ValueError, AssertionError):
+            raise InputError("<command line>", "--geo-origin", geo_origin, "lat,lon,alt (three numbers)") from None
+    for path in export.export(p, fmt, out, agent=agent, geo_origin=origin, tolerance=tolerance, scenario=s):
+        click.echo(f"wrote {path}")
 
 
 @main.command(name="verify")
@@ -282,11 +342,12 @@ def demo(out_dir, arch):
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     code = 0
-    for method, interval in (("decentralized", None), ("decentralized", 2.0)):
+    for method, interval in (("decentralized", 1.0), ("sequential", None), ("centralized", None)):
         label = method if interval is None else f"{method} (updates every {interval:g} s)"
-        p, report = run_plan(s, method, _planner_options(64, interval, 0.25), None)
+        p, report, inspection = run_plan(s, method, _planner_options(64, interval, 0.1, inspect=True), None)
         name = method if interval is None else f"{method}-updates"
         plan_io.write(p, out / f"{name}.json")
+        _pictures(s, p, inspection, out / f"{name}.rrd", out / f"{name}.png")
         click.echo(_summary(p, report).replace(f"[{method}]", f"[{label}]"))
         rows.append((label, p, report))
         code = code or (0 if p.status == "solved" else 3)

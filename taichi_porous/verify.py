@@ -2,16 +2,21 @@
 
 The verifier trusts nothing the planner computed. It reads the plan JSON as a plain dict (no planner
 code, no Taichi), rebuilds every figure from the positions (m) and the time base (s) and compares it
-with the scenario. A check passes only if it was actually carried out: an obstacle that cannot be
-evaluated (a missing optional loader) makes the clearance check "not checked", which is not a pass.
+with the scenario. A check passes only if it was carried out: an obstacle kind without a distance
+function here makes the clearance check "not checked", which is not a pass.
 
 Motion model (the plan contract). ``time`` (K,) is the common time base; an agent's ``positions`` are
 (K, 3) UAV centres, ``null`` where it is not in the airspace; between two samples motion is linear.
 An agent is in the airspace on its *presence window*: from its ``start_time`` to the end of the plan
 (``after_arrival = "hold"``) or to its ``arrived_at`` (``"remove"``). Rows must be non-null exactly
 from the last sample at or before ``start_time`` (the one that brackets an off-grid start) to the last
-sample (hold) or to the first sample at or after ``arrived_at`` (remove). In a planar problem every
-distance is measured in x, y (z is the domain's and is only checked by ``domain``).
+sample (hold) or to the first sample at or after ``arrived_at`` (remove). With linear motion a UAV
+reaches its goal at a sample, so ``arrived_at`` is normally a sample time.
+
+Planar problems (as the solid mask, obstacles.py) measure in x, y: boxes, cylinders and grid maps are
+infinite prisms, a mesh is its triangles' footprint; a sphere keeps its z, the UAV flying at the
+plane's height. The plane's z itself is checked by ``domain``. Grid-map cells span [domain min z,
+domain min z + height] in 3D (the whole domain height when ``height`` is not given).
 
 Checks and their tolerances (``worst`` is the figure with the smallest margin over all agents):
 
@@ -20,7 +25,7 @@ format     schema, each scenario agent exactly once, one row per time, finite   
            numbers, uniform time step, rows null exactly outside the presence window
 start      |p(start_time) - start| (interpolated when start_time is off the grid)      <= 1e-6 m
 arrival    arrived_at                                                                  <= arrival_time + 1e-9 s
-goal       |p(arrived_at) - goal|                                                      <= goal tolerance
+goal       |p(arrived_at) - goal| (an emergency landing moves goal and deadline)        <= goal tolerance
 hold       |p(t) - goal| for samples after arrived_at (hold only)                      <= 1e-9 m
 separation continuous-time closest approach of every pair, per time interval           >= separation - 1e-9 m
 clearance  signed distance from every path segment to the true obstacle geometry       >= clearance - 1e-9 m
@@ -40,12 +45,14 @@ golden-section search: the result exceeds the true minimum by at most ``length *
 the triangles (float32) on points sampled along each segment, refined where the Lipschitz lower bound
 ``(f(a) + f(b) - |ab|) / 2`` of a sub-interval falls below the threshold; the remaining gap and a
 float32 rounding bound are subtracted. Mesh distance is unsigned (meshes need not be watertight): a
-path that enters a mesh must cross its surface and is caught there.
+path that enters a mesh must cross its surface and is caught there (in 3D; a path wholly inside a
+closed mesh is not). Both obstacle searches are pruned with 1-Lipschitz bounds (k-d trees for grid
+maps), so only segments that may come below the clearance, or hold the overall minimum, are refined.
 """
 from __future__ import annotations
 
-import importlib
-import importlib.util
+import functools
+import itertools
 import json
 import math
 import sys
@@ -57,6 +64,8 @@ from scipy.spatial import cKDTree
 
 from . import scenario as scenario_mod
 from .errors import InputError
+from .io.gridmap import load_blocked
+from .io.mesh import load_triangles
 from .scenario import Box, Cylinder, GridMapObstacle, MeshObstacle, Scenario, Sphere
 
 SCHEMA = "taichi-porous/plan@1"
@@ -70,6 +79,7 @@ STEP_RTOL = 1e-6  # relative to time_step: uniformity of the time base
 POS_EPS = 1e-9  # m: rounding of positions in plan files, for the turn-angle allowance
 ZERO_MOVE = 1e-6  # m: shorter displacements are hovering; their direction is rounding noise
 GOLDEN_ITERS = 64
+_MESH_ROUNDS, _MESH_SPLIT, _MESH_POINTS = 8, 8, 4_000_000  # refinement of mesh distance sampling
 _GOLD = 0.6180339887498949
 
 
@@ -134,8 +144,11 @@ def _judge(name, values, limits, *, upper: bool, ok, where, unit_limit=None) -> 
     scale = np.maximum(np.abs(limits), 1e-12)
     margin = (limits - values) / scale if upper else (values - limits) / scale
     margin = np.where(np.isnan(margin), -np.inf, margin)
+    ok = np.asarray(ok, bool)
+    bad = int(np.count_nonzero(~ok))
+    if bad:  # show a failing entry even where a tolerance (turn-rate allowance) reorders margins
+        margin = np.where(ok, np.inf, margin)
     i = int(np.argmin(margin))
-    bad = int(np.count_nonzero(~np.asarray(ok)))
     detail = where(i) + (f" ({bad} violations)" if bad > 1 else "")
     return Check(name, bad == 0, float(values[i]), float(limits[i]), detail)
 
@@ -152,6 +165,9 @@ class _RawAgent:
     arrived_at: float | None
 
 
+_NAN3 = (math.nan,) * 3
+
+
 def _is_num(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -160,13 +176,11 @@ def _rows(file, key: str, rows) -> tuple[np.ndarray, np.ndarray]:
     """JSON rows ([x, y, z] or null) -> ((R, 3) float with NaN rows, (R,) null mask)."""
     if not isinstance(rows, list):
         raise InputError(file, key, rows, "a list of [x, y, z] rows or null")
-    nan3 = (math.nan,) * 3
-    null = np.fromiter((r is None for r in rows), bool, len(rows))
-    well_typed = all(isinstance(r, list) and len(r) == 3 and all(_is_num(v) for v in r)
-                     for r in rows if r is not None)
-    if well_typed:
-        arr = np.array([nan3 if r is None else r for r in rows], float).reshape(len(rows), 3)
-        return arr, null
+    if set(map(type, rows)) <= {list, type(None)}:  # type checks by map(): C speed on big plans
+        filled = [_NAN3 if r is None else r for r in rows]
+        if set(map(len, filled)) <= {3} and set(map(type, itertools.chain.from_iterable(filled))) <= {int, float}:
+            null = np.fromiter((r is None for r in rows), bool, len(rows))
+            return np.array(filled, float).reshape(len(rows), 3), null
     for k, r in enumerate(rows):  # only on malformed input: name the first bad row
         if r is not None and not (isinstance(r, list) and len(r) == 3 and all(_is_num(v) for v in r)):
             raise InputError(file, f"{key}[{k}]", r, "[x, y, z] (3 numbers) or null")
@@ -221,10 +235,6 @@ class _Motion:
     arrived: np.ndarray
     tol_t: float
 
-    @property
-    def ids(self) -> list[str]:
-        return [a.id for a in self.agents]
-
     def at(self, tq: np.ndarray) -> np.ndarray:
         """(N,) query times -> (N, 3) positions, linear between samples; NaN outside the time base
         or where a needed row is null. A time within tol_t of a sample takes that sample's row."""
@@ -254,6 +264,7 @@ class _Motion:
         mask = finite & (t[None, :-1] < self.e[:, None] - self.tol_t) & (t[None, 1:] > self.s[:, None] + self.tol_t)
         return mask, disp, np.diff(t)
 
+    @functools.cached_property
     def clipped_segments(self):
         """Segments clipped to the presence window (what the UAV sweeps in the airspace).
         Returns (agent (S,), a (S, 3), b (S, 3), t_lo (S,), t_hi (S,))."""
@@ -281,7 +292,7 @@ def _format(scn: Scenario, schema, t: np.ndarray, raw: list[_RawAgent]) -> tuple
     elif K > 1 and not np.all(np.diff(t) > 0):
         k = int(np.argmin(np.diff(t)))
         issues.append(f"time is not increasing at time[{k + 1}] = {t[k + 1]:.9g}")
-    if issues and not issues[-1].startswith("schema"):
+    if issues and issues[-1].startswith("time"):  # nothing else can be measured on this time base
         return Check("format", False, len(issues), 0, "; ".join(issues)), None
     dt = np.diff(t)
     tol_t = STEP_RTOL * scn.time_step
@@ -363,8 +374,25 @@ def _check_start(m: _Motion) -> Check:
     return _judge("start", err, START_TOL, upper=True, ok=err <= START_TOL, where=_where_agent(m, start_t))
 
 
+def _targets(scn: Scenario, m: _Motion) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) goals and (N,) deadlines after events: an emergency landing at ``at`` makes the agent's
+    goal the ground point below its position then (domain min z; in a planar problem the plane is
+    the ground, so the point itself) with deadline ``at + within``. Later events override earlier."""
+    goal = np.array([a.goal for a in m.agents], float).reshape(-1, 3)
+    deadline = np.array([a.arrival_time for a in m.agents], float)
+    index = {a.id: i for i, a in enumerate(m.agents)}
+    for ev in sorted(scn.events, key=lambda e: e.at):
+        i = index.get(ev.agent)
+        if i is None:
+            continue
+        p = m.at(np.full(len(m.agents), ev.at))[i]
+        goal[i] = (p[0], p[1], scn.domain.min[2])
+        deadline[i] = ev.at + ev.within
+    return goal, deadline
+
+
 def _check_arrival(scn: Scenario, m: _Motion) -> list[Check]:
-    deadline = np.array([a.arrival_time for a in m.agents])
+    goal, deadline = _targets(scn, m)
     arr = m.arrived
     ok = np.isfinite(arr) & (arr <= deadline + TIME_TOL) & (arr >= m.s - m.tol_t) & (arr <= m.t[-1] + m.tol_t)
 
@@ -376,19 +404,11 @@ def _check_arrival(scn: Scenario, m: _Motion) -> list[Check]:
             return f"{a}: arrived_at = {arr[i]:.6g} s is outside its flight [{m.s[i]:.6g}, {m.t[-1]:.6g}] s"
         return f"{a} at t={arr[i]:.6g} s"
 
-    arrival = _judge("arrival", np.where(ok | np.isfinite(arr), arr, np.inf), deadline, upper=True, ok=ok, where=where)
-    if arrival.ok is False and not np.all(ok) and not arrival.detail.startswith(tuple(a.id for a in m.agents)):
-        pass
-    if not np.all(ok[np.isfinite(arr)] | True):
-        pass
-    # an arrival outside the flight is a failure even when before the deadline
-    if not np.all(ok) and arrival.ok:
-        i = int(np.flatnonzero(~ok)[0])
-        arrival = Check("arrival", False, float(arr[i]), float(deadline[i]), where(i))
+    # an arrival outside the flight counts as infinitely late; where() says why
+    arrival = _judge("arrival", np.where(ok, arr, np.inf), deadline, upper=True, ok=ok, where=where)
 
     tol = scn.resolved_goal_tolerance()
     has = np.isfinite(arr)
-    goal = np.array([a.goal for a in m.agents]).reshape(-1, 3)
     p = m.at(np.where(has, arr, m.t[0]))
     miss = np.linalg.norm(p - goal, axis=1)
     miss = np.where(np.isnan(miss), np.inf, miss)[has]
@@ -411,7 +431,7 @@ def _check_arrival(scn: Scenario, m: _Motion) -> list[Check]:
 
 def _check_domain(scn: Scenario, m: _Motion) -> Check:
     lo, hi = np.asarray(scn.domain.min), np.asarray(scn.domain.max)
-    i, a, b, t_lo, t_hi = m.clipped_segments()
+    i, a, b, t_lo, t_hi = m.clipped_segments
     pts = np.concatenate([a, b]) if len(i) else np.asarray(m.at(m.s))
     who = np.concatenate([i, i]) if len(i) else np.arange(len(m.agents))
     when = np.concatenate([t_lo, t_hi]) if len(i) else m.s
@@ -434,7 +454,8 @@ def _check_rates(scn: Scenario, m: _Motion) -> list[Check]:
     v_min = np.array([a.v_min for a in m.agents])
     i, k = np.nonzero(mask)
     w = lambda j: f"{m.agents[i[j]].id} at t=[{t[k[j]]:.6g}, {t[k[j] + 1]:.6g}] s"
-    checks = [_judge("speed_max", speed[i, k], v_max[i], upper=True, ok=speed[i, k] <= v_max[i] * (1 + RATE_RTOL), where=w)]
+    sp = speed[i, k]
+    checks = [_judge("speed_max", sp, v_max[i], upper=True, ok=sp <= v_max[i] * (1 + RATE_RTOL), where=w)]
 
     start_t = np.array([a.start_time for a in m.agents])
     arr = np.where(np.isfinite(m.arrived), m.arrived, np.inf)
@@ -490,10 +511,35 @@ def _pair_closest(a_i, b_i, a_j, b_j, lo, hi):
     return np.linalg.norm(d0 + w * tau[:, None], axis=1), tau
 
 
+def _near_pairs(mid, half, reach: float) -> np.ndarray:
+    """(P, 2) index pairs i < j with |mid_i - mid_j| - half_i - half_j <= reach: the only segment
+    pairs that can come within ``reach``. One k-d tree holds the short segments; the few long ones
+    (over 4x the 90th percentile of half-lengths) query it with their own radius and are paired
+    among themselves directly, so one fast (or teleporting) agent does not widen every query."""
+    cap = max(4.0 * float(np.quantile(half, 0.9)), reach)
+    long = half > cap
+    short_idx, long_idx = np.flatnonzero(~long), np.flatnonzero(long)
+    tree = cKDTree(mid[short_idx])
+    h_short = float(half[short_idx].max())
+    parts = [short_idx[tree.query_pairs(reach + 2 * h_short + 1e-12, output_type="ndarray")].reshape(-1, 2)]
+    if long_idx.size:
+        hits = tree.query_ball_point(mid[long_idx], reach + half[long_idx] + h_short + 1e-12)
+        counts = np.fromiter((len(h) for h in hits), int, len(hits))  # a loop over the few long ones
+        if counts.sum():
+            parts.append(np.column_stack([np.repeat(long_idx, counts), short_idx[np.concatenate(hits).astype(int)]]))
+        li, lj = np.triu_indices(long_idx.size, 1)
+        parts.append(np.column_stack([long_idx[li], long_idx[lj]]))
+    pairs = np.sort(np.concatenate(parts), axis=1)
+    gap = np.linalg.norm(mid[pairs[:, 0]] - mid[pairs[:, 1]], axis=1) - half[pairs[:, 0]] - half[pairs[:, 1]]
+    return pairs[gap <= reach]
+
+
 def closest_approaches(t, pos, s, e, radius: float, *, ndim: int = 3):
     """Every (pair, time interval) whose continuous-time closest approach is below ``radius``, plus
-    the overall minimum. Indexed per interval by a k-d tree over segment midpoints: two segments
-    with midpoints m_i, m_j and half-lengths h_i, h_j are never closer than |m_i - m_j| - h_i - h_j.
+    the overall minimum. Indexed per interval by a k-d tree over segment midpoints (``_near_pairs``):
+    two segments with midpoints m_i, m_j and half-lengths h_i, h_j are never closer than
+    |m_i - m_j| - h_i - h_j. The search radius is the larger of ``radius`` and the best distance
+    so far (from each agent's nearest midpoint), so the overall minimum is always exact.
 
     t: (K,) s; pos: (N, K, 3) m (NaN where null); s, e: (N,) presence windows (s).
     Returns (pairs (P, 3) int [i, j, k] with i < j, dist (P,), when (P,) s, best (dist, i, j, time))."""
@@ -509,7 +555,6 @@ def closest_approaches(t, pos, s, e, radius: float, *, ndim: int = 3):
         mid, half = 0.5 * (a + b), 0.5 * np.linalg.norm(b - a, axis=1)
         lo_w = np.clip((s[act] - t0) / (t1 - t0), 0, 1)
         hi_w = np.clip((e[act] - t0) / (t1 - t0), 0, 1)
-        tree = cKDTree(mid)
 
         def exact(p):
             lo = np.maximum(lo_w[p[:, 0]], lo_w[p[:, 1]])
@@ -518,15 +563,12 @@ def closest_approaches(t, pos, s, e, radius: float, *, ndim: int = 3):
             return np.where(lo <= hi, d, np.inf), tau
 
         # an upper bound of this interval's minimum from each agent's nearest midpoint neighbour
-        _, nn = tree.query(mid, k=2)
-        nn_pairs = np.stack([np.arange(act.size), nn[:, 1]], axis=1)
-        d_nn, _ = exact(nn_pairs)
+        _, nn = cKDTree(mid).query(mid, k=2)
+        d_nn, _ = exact(np.stack([np.arange(act.size), nn[:, 1]], axis=1))
         reach = max(radius, min(float(d_nn.min()), best[0]))
-        pairs = tree.query_pairs(reach + 2 * half.max() + 1e-12, output_type="ndarray")
+        pairs = _near_pairs(mid, half, reach)
         if pairs.size == 0:
             continue
-        gap = np.linalg.norm(mid[pairs[:, 0]] - mid[pairs[:, 1]], axis=1) - half[pairs[:, 0]] - half[pairs[:, 1]]
-        pairs = pairs[gap <= reach]
         d, tau = exact(pairs)
         if d.size and d.min() < best[0]:
             j = int(np.argmin(d))
@@ -545,14 +587,15 @@ def closest_approaches(t, pos, s, e, radius: float, *, ndim: int = 3):
 def _check_separation(scn: Scenario, m: _Motion) -> Check:
     if len(m.agents) < 2:
         return _na("separation", "fewer than two agents", scn.separation)
-    pairs, _, _, (dmin, i, j, when) = closest_approaches(m.t, m.pos, m.s, m.e, scn.separation,
+    pairs, dist, _, (dmin, i, j, when) = closest_approaches(m.t, m.pos, m.s, m.e, scn.separation,
                                                          ndim=2 if scn.planar else 3)
     if i < 0:
         return _na("separation", "no two agents in the airspace at the same time", scn.separation)
-    bad = {(int(p), int(q)) for p, q, _ in pairs if True} if len(pairs) else set()
-    n_bad = len(bad)
+    pairs = pairs[dist < scn.separation - DIST_TOL]
+    n_bad = len(np.unique(pairs[:, :2], axis=0)) if len(pairs) else 0
     ok = dmin >= scn.separation - DIST_TOL
-    detail = f"{m.agents[i].id} / {m.agents[j].id} at t={when:.6g} s" + (f" ({n_bad} pairs too close)" if n_bad > 1 else "")
+    detail = f"{m.agents[i].id} / {m.agents[j].id} at t={when:.6g} s"
+    detail += f" ({n_bad} pairs too close)" if n_bad > 1 else ""
     return Check("separation", ok, dmin, scn.separation, detail)
 
 
@@ -574,27 +617,33 @@ def _sdf_cylinder(p, center, radius, z):
     return np.hypot(np.maximum(q_r, 0), np.maximum(q_z, 0)) + np.minimum(np.maximum(q_r, q_z), 0)
 
 
-def _sdf_sphere(p, center, radius):
-    return np.linalg.norm(p - np.asarray(center)[: p.shape[1]], axis=1) - radius
+def _sdf_sphere(p, center, radius, z_plane=None):
+    """p (P, 3), or (P, 2) at height z_plane (a planar problem: the sphere stays 3D, as in the
+    solid mask, so the distance is the true one of a UAV flying at the plane's height)."""
+    c = np.asarray(center, float)
+    if p.shape[1] == 2:
+        return np.sqrt(np.sum((p - c[:2]) ** 2, axis=1) + (z_plane - c[2]) ** 2) - radius
+    return np.linalg.norm(p - c, axis=1) - radius
 
 
 def _convex_min(a, b, sdf, thr: float):
     """Per segment min of a convex, 1-Lipschitz signed distance along a -> b ((S, D) each).
+    ``sdf(points (P, D), rows (P,))``: rows index the segments (for per-segment obstacles).
 
     Exact (golden-section, error <= |ab| * 0.618**GOLDEN_ITERS) where it can matter: for every
     segment whose bound min(f) >= f(mid) - |ab|/2 is below max(thr, best endpoint value); elsewhere
     that lower bound is returned (it is >= thr and not the overall minimum).
     Returns (value (S,), tau (S,), error bound (S,))."""
-    fa, fb = sdf(a), sdf(b)
+    rows = np.arange(len(a))
+    fa, fb = sdf(a, rows), sdf(b, rows)
     half = 0.5 * np.linalg.norm(b - a, axis=1)
-    lower = sdf(0.5 * (a + b)) - half
-    value, tau = lower.copy(), np.full(len(a), 0.5)
+    lower = sdf(0.5 * (a + b), rows) - half
+    value, tau, bound = lower.copy(), np.full(len(a), 0.5), np.zeros(len(a))
     if len(a) == 0:
-        return value, tau, half
+        return value, tau, bound
     refine = np.flatnonzero(lower <= max(thr, float(np.minimum(fa, fb).min())))
     A, B = a[refine], b[refine]
-    f = lambda x: sdf_sub(A + (B - A) * x[:, None])
-    sdf_sub = _restrict(sdf, refine)
+    f = lambda x: sdf(A + (B - A) * x[:, None], refine)  # noqa: E731
     lo, hi = np.zeros(len(refine)), np.ones(len(refine))
     c, d = hi - _GOLD * (hi - lo), lo + _GOLD * (hi - lo)
     fc, fd = f(c), f(d)
@@ -609,43 +658,18 @@ def _convex_min(a, b, sdf, thr: float):
     j = np.argmin(cand, axis=0)
     value[refine] = cand[j, np.arange(len(refine))]
     tau[refine] = cand_tau[j, np.arange(len(refine))]
-    bound = np.zeros(len(a))
     bound[refine] = 2 * half[refine] * _GOLD ** GOLDEN_ITERS
     return value, tau, bound
 
 
-class _PerPoint:
-    """An sdf whose obstacle parameters differ per segment (grid-map cells): restrictable by index."""
-
-    def __init__(self, lo, hi):
-        self.lo, self.hi = lo, hi
-
-    def __call__(self, p):
-        return _sdf_box(p, self.lo, self.hi)
-
-    def take(self, idx):
-        return _PerPoint(self.lo[idx], self.hi[idx])
-
-
-def _restrict(sdf, idx):
-    return sdf.take(idx) if isinstance(sdf, _PerPoint) else sdf
-
-
-def _optional(module: str, attr: str):
-    """An optional loader written elsewhere in the package; None while it does not exist."""
-    if importlib.util.find_spec(module) is None:
-        return None
-    return getattr(importlib.import_module(module), attr, None)
-
-
-def _grid_map_clearance(scn: Scenario, obs: GridMapObstacle, a, b, thr):
-    """Blocked cells of a MovingAI map as boxes (x, y from the map, z up to ``height``)."""
-    load_blocked = _optional("taichi_porous.io.gridmap", "load_blocked")
-    if load_blocked is None:
-        return None
-    blocked = np.asarray(load_blocked(obs), bool)  # (W, H), [i, j]: column i from x origin, row j from y origin
+def _grid_map_clearance(scn: Scenario, index: int, obs: GridMapObstacle, a, b, thr):
+    """Blocked cells of a MovingAI map as boxes, one per cell (uniform size, so one k-d tree
+    radius bounds them all): x, y from the map's origin (default: the domain's min x, y), z over
+    [domain min z, domain min z + height] (default: the whole domain height), as in the solid mask."""
+    blocked = np.asarray(load_blocked(obs.path, key=f"obstacles[{index}].path"), bool)  # (W, H), [x, y up]
     nd = a.shape[1]
-    origin = np.asarray(obs.origin if obs.origin is not None else scn.domain.min[:2], float)
+    d = scn.domain
+    origin = np.asarray(obs.origin if obs.origin is not None else d.min[:2], float)
     cells = np.argwhere(blocked)
     S = len(a)
     if cells.size == 0 or S == 0:
@@ -655,15 +679,15 @@ def _grid_map_clearance(scn: Scenario, obs: GridMapObstacle, a, b, thr):
     hi = lo.copy()
     hi[:, :2] += obs.cell_size
     if nd == 3:
-        lo[:, 2] = -np.inf
-        hi[:, 2] = np.inf if obs.height is None else obs.height
+        lo[:, 2] = d.min[2]
+        hi[:, 2] = d.max[2] if obs.height is None else d.min[2] + obs.height
     centres = lo[:, :2] + 0.5 * obs.cell_size
     half_cell = obs.cell_size / math.sqrt(2)
     cell_tree = cKDTree(centres)
     mid = 0.5 * (a[:, :2] + b[:, :2])
     half = 0.5 * np.linalg.norm(b[:, :2] - a[:, :2], axis=1)
     d_nn, nn = cell_tree.query(mid)
-    upper = np.minimum(_sdf_box(a, lo[nn], hi[nn]), _sdf_box(b, lo[nn], hi[nn]))
+    upper = np.minimum(_sdf_box(a, lo[nn], hi[nn]), _sdf_box(b, lo[nn], hi[nn]))  # to the nearest cell
     reach = max(thr, float(upper.min()))
     near = np.flatnonzero(d_nn - half - half_cell <= reach)  # others cannot come closer than reach
     value, tau, bound = np.full(S, np.inf), np.zeros(S), np.zeros(S)
@@ -674,22 +698,24 @@ def _grid_map_clearance(scn: Scenario, obs: GridMapObstacle, a, b, thr):
     si, ci = near[pairs["i"]], pairs["j"]
     keep = pairs["v"] - half[si] - half_cell <= reach
     si, ci = si[keep], ci[keep]
-    v, t, bd = _convex_min(a[si], b[si], _PerPoint(lo[ci], hi[ci]), thr)
+    lo_p, hi_p = lo[ci], hi[ci]
+    v, t, bd = _convex_min(a[si], b[si], lambda p, r: _sdf_box(p, lo_p[r], hi_p[r]), thr)
     order = np.lexsort((v, si))  # per segment, its smallest value first
     first = order[np.r_[True, si[order][1:] != si[order][:-1]]]
     value[si[first]], tau[si[first]], bound[si[first]] = v[first], t[first], bd[first]
     return value, tau, bound
 
 
-def _mesh_clearance(scn: Scenario, obs: MeshObstacle, a, b, thr):
-    """Unsigned distance to the mesh triangles (open3d, float32), certified by Lipschitz refinement."""
-    load_triangles = _optional("taichi_porous.io.mesh", "load_triangles")
-    if load_triangles is None:
-        return None
-    import open3d as o3d
+def _mesh_clearance(scn: Scenario, index: int, obs: MeshObstacle, a, b, thr):
+    """Unsigned distance to the mesh triangles (open3d, float32), certified by Lipschitz refinement.
+    A planar problem measures in x, y to the triangles' footprint (flattened), as the solid mask does."""
+    import open3d as o3d  # heavy (about 1 s): only when a mesh is checked
 
-    z = scn.domain.min[2]
-    tri = np.asarray(load_triangles(obs, scn.planar, z), float).reshape(-1, 3, 3)
+    tri = np.asarray(load_triangles(obs.path, obs.up, obs.scale, obs.offset, key=f"obstacles[{index}].path"),
+                     float).reshape(-1, 3, 3)
+    if scn.planar:
+        tri = tri.copy()
+        tri[..., 2] = 0.0
     S = len(a)
     if len(tri) == 0 or S == 0:
         return np.full(S, np.inf), np.zeros(S), np.zeros(S)
@@ -700,46 +726,52 @@ def _mesh_clearance(scn: Scenario, obs: MeshObstacle, a, b, thr):
     extent = float(np.abs(verts).max())
 
     def f(p):
-        q = p if p.shape[1] == 3 else np.column_stack([p, np.full(len(p), z)])
+        q = p if p.shape[1] == 3 else np.column_stack([p, np.zeros(len(p))])
         q = (q - shift).astype(np.float32)
         return scene.compute_distance(o3d.core.Tensor(q)).numpy().astype(float)
 
-    f32 = 8 * 2.0**-24 * (extent + float(np.abs(np.concatenate([a, b]) [:, :3] - shift[: a.shape[1]]).max()))
+    f32 = 8 * 2.0**-24 * (extent + float(np.abs(np.concatenate([a, b]) - shift[: a.shape[1]]).max()))
+    value, tau, low = _lipschitz_min(a, b, f, thr, 1e-3 * max(thr, min(scn.grid.spacing[: scn.grid.ndim])))
+    return value, tau, np.maximum(value - low, 0.0) + f32
+
+
+def _lipschitz_min(a, b, f, thr, precision):
+    """Per segment min of a 1-Lipschitz f along a -> b ((S, D) each), decided against ``thr``.
+
+    On a sub-interval of length L with end values f0, f1, min f >= (f0 + f1 - L) / 2. Starting from
+    the whole segments, every sub-interval that this bound cannot decide (bound below thr, yet no
+    sample below it) is split in _MESH_SPLIT, for up to _MESH_ROUNDS rounds or _MESH_POINTS new
+    evaluations per round; so is every sub-interval that may hold a value more than ``precision``
+    below the smallest sample (to report the overall minimum that closely).
+    Returns (value: min sample (S,), tau (S,), low: certified lower bound (S,))."""
+    S = len(a)
     length = np.linalg.norm(b - a, axis=1)
-    h = 0.5 * max(thr, min(scn.grid.spacing[: scn.grid.ndim]))
-    n = np.clip(np.ceil(length / h).astype(int), 1, 64)
-    seg = np.repeat(np.arange(S), n)  # one entry per sub-interval
-    off = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n)
-    t0, t1 = off / n[seg], (off + 1) / n[seg]
-    pt = lambda tt, ss: a[ss] + (b[ss] - a[ss]) * tt[:, None]
-    f0, f1 = f(pt(t0, seg)), f(pt(t1, seg))
-    value, tau = np.full(S, np.inf), np.zeros(S)
-    floor = math.inf  # lower bound of the sub-intervals dropped as certified
-    for _ in range(8):
-        fv, ft = np.where(f0 <= f1, f0, f1), np.where(f0 <= f1, t0, t1)
-        order = np.lexsort((fv, seg))
-        first = order[np.r_[True, seg[order][1:] != seg[order][:-1]]]
-        better = fv[first] < value[seg[first]]
-        value[seg[first][better]], tau[seg[first][better]] = fv[first][better], ft[first][better]
+    seg, t0, t1 = np.arange(S), np.zeros(S), np.ones(S)
+    f0, f1 = f(a), f(b)
+    value, tau, low = np.minimum(f0, f1), np.where(f0 <= f1, 0.0, 1.0), np.full(S, np.inf)
+    frac = np.arange(1, _MESH_SPLIT) / _MESH_SPLIT
+    for rnd in range(_MESH_ROUNDS + 1):
         lower = 0.5 * (f0 + f1 - length[seg] * (t1 - t0))
-        cut = max(thr, float(value.min())) - DIST_TOL
-        keep = lower < cut
-        floor = min(floor, cut)
-        if not np.any(keep) or keep.sum() * 8 > 4_000_000:
+        undecided = (lower < thr - DIST_TOL) & (np.minimum(f0, f1) >= thr - DIST_TOL)
+        keep = undecided | (lower < value.min() - precision)  # and pin down the overall minimum
+        last = rnd == _MESH_ROUNDS or keep.sum() * (_MESH_SPLIT - 1) > _MESH_POINTS
+        done = ~keep | last
+        np.minimum.at(low, seg[done], lower[done])
+        if last or not keep.any():
             break
-        seg, t0, t1 = seg[keep], t0[keep], t1[keep]
-        m = 8  # split each kept sub-interval into m
-        seg = np.repeat(seg, m)
-        w = np.repeat(t1 - t0, m) / m
-        t0 = np.repeat(t0, m) + np.tile(np.arange(m), len(w) // m) * w
-        t1 = t0 + w
-        f0, f1 = f(pt(t0, seg)), f(pt(t1, seg))
-    lower = 0.5 * (f0 + f1 - length[seg] * (t1 - t0))
-    low = np.full(S, np.inf)
-    np.minimum.at(low, seg, lower)
-    low = np.minimum(low, np.where(value < floor, value, floor))
-    bound = np.maximum(value - low, 0.0) + f32
-    return value, tau, bound
+        seg, t0, t1, f0, f1 = seg[keep], t0[keep], t1[keep], f0[keep], f1[keep]
+        inner = t0[:, None] + (t1 - t0)[:, None] * frac  # (M, split - 1)
+        s_in = np.repeat(seg, _MESH_SPLIT - 1)
+        f_in = f(a[s_in] + (b[s_in] - a[s_in]) * inner.reshape(-1, 1)).reshape(inner.shape)
+        np.minimum.at(value, s_in, f_in.ravel())
+        hit = f_in.ravel() == value[s_in]
+        tau[s_in[hit]] = inner.ravel()[hit]
+        nodes_t = np.column_stack([t0, inner, t1])
+        nodes_f = np.column_stack([f0, f_in, f1])
+        seg = np.repeat(seg, _MESH_SPLIT)
+        t0, t1 = nodes_t[:, :-1].ravel(), nodes_t[:, 1:].ravel()
+        f0, f1 = nodes_f[:, :-1].ravel(), nodes_f[:, 1:].ravel()
+    return value, tau, low
 
 
 def _check_clearance(scn: Scenario, m: _Motion) -> Check:
@@ -747,29 +779,29 @@ def _check_clearance(scn: Scenario, m: _Motion) -> Check:
     if not scn.obstacles:
         return _na("clearance", "no obstacles", limit)
     nd = 2 if scn.planar else 3
-    who, a, b, t_lo, t_hi = m.clipped_segments()
+    who, a, b, t_lo, t_hi = m.clipped_segments
     if len(who) == 0:  # a single sample: the UAV is a point
         who = np.arange(len(m.agents))
         a = b = m.at(m.s)
         t_lo = t_hi = m.s
     a, b = a[:, :nd], b[:, :nd]
+    z_plane = scn.domain.min[2]
     best = (math.inf, 0.0, "")
     unchecked, n_bad = [], 0
     for oi, obs in enumerate(scn.obstacles):
         if isinstance(obs, Box):
-            res = _convex_min(a, b, lambda p, o=obs: _sdf_box(p, np.asarray(o.min[:nd]), np.asarray(o.max[:nd])), limit)
+            lo, hi = np.asarray(obs.min[:nd]), np.asarray(obs.max[:nd])
+            res = _convex_min(a, b, lambda p, _: _sdf_box(p, lo, hi), limit)
         elif isinstance(obs, Cylinder):
-            res = _convex_min(a, b, lambda p, o=obs: _sdf_cylinder(p, o.center, o.radius, o.z), limit)
+            res = _convex_min(a, b, lambda p, _, o=obs: _sdf_cylinder(p, o.center, o.radius, o.z), limit)
         elif isinstance(obs, Sphere):
-            res = _convex_min(a, b, lambda p, o=obs: _sdf_sphere(p, o.center, o.radius), limit)
+            res = _convex_min(a, b, lambda p, _, o=obs: _sdf_sphere(p, o.center, o.radius, z_plane), limit)
         elif isinstance(obs, GridMapObstacle):
-            res = _grid_map_clearance(scn, obs, a, b, limit)
+            res = _grid_map_clearance(scn, oi, obs, a, b, limit)
         elif isinstance(obs, MeshObstacle):
-            res = _mesh_clearance(scn, obs, a, b, limit)
-        else:
-            res = None
-        if res is None:
-            unchecked.append(f"obstacles[{oi}] ({obs.kind}: loader not available)")
+            res = _mesh_clearance(scn, oi, obs, a, b, limit)
+        else:  # a kind added to scenario.py without a distance here is reported, never passed
+            unchecked.append(f"obstacles[{oi}] ({obs.kind}: no distance function)")
             continue
         value, tau, bound = res
         certified = value - bound
@@ -784,7 +816,7 @@ def _check_clearance(scn: Scenario, m: _Motion) -> Check:
     if not best[2]:
         return Check("clearance", False, math.nan, limit, tail[2:], checked=False)
     violated = best[0] < limit - DIST_TOL
-    detail = best[2] + (f" ({n_bad} segment-obstacle violations)" if n_bad > 1 else "") + tail
+    detail = best[2] + (f" ({n_bad} segments too close)" if n_bad > 1 else "") + tail
     return Check("clearance", not violated and not unchecked, best[1], limit, detail, checked=violated or not unchecked)
 
 
@@ -847,7 +879,8 @@ def format_report(report: Report) -> str:
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     lines = ["  ".join(r[i].ljust(widths[i]) for i in range(4)) + "  " + r[4] for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths) + "  " + "-" * 5)
-    verdict = "PASS" if report.ok else "FAIL: " + ", ".join(report.failed)
+    verdict = "PASS" if report.ok else "FAIL: " + ", ".join(
+        c.name + ("" if c.checked else " (not checked)") for c in report.checks if not c.ok)
     return "\n".join(line.rstrip() for line in lines) + "\n" + verdict
 
 

@@ -41,18 +41,21 @@ def test_smoothing_reaches_curvature_limit(seed, kmax):
 
 def test_smoothing_fixes_initial_heading():
     v = paths.resample(_zigzag(c=2), 150)
-    h = np.array([0.0, 1.0, 0.0])
+    h = np.array([np.cos(0.5), np.sin(0.5), 0.0])  # 29 degrees off the path's direction
     out, ok = paths.smooth(v, 1.0, None, heading=h)
+    assert ok.any()
     d = out[:, 1] - out[:, 0]
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    assert np.allclose(d[ok], h, atol=1e-6)
+    ds = np.linalg.norm(d, axis=-1)
+    turn = np.arccos(np.clip((d @ h) / ds, -1, 1))
+    # the turn from the heading onto the first segment obeys the same curvature limit
+    assert np.all(turn[ok] / ds[ok] <= 1.0)
 
 
 def test_slope_limit_in_3d():
     v = _zigzag(c=3)
     v[..., 2] = np.linspace(0, 1.0, v.shape[1])[None, :] + 0.2 * np.sin(np.linspace(0, 20, v.shape[1]))
     v = paths.resample(v, 120)
-    out, ok = paths.smooth(v, 5.0, 0.5, iterations=4000)
+    out, ok = paths.smooth(v, 5.0, 0.5)
     assert ok.any()
     assert np.all(paths.slope(out[ok]) <= 0.5)
 
@@ -63,3 +66,17 @@ def test_dedupe_drops_near_copies_keeps_shortest():
     length = np.nanmax(paths.arc_lengths(copies), axis=1)
     kept = paths.dedupe(copies, length, tol=0.01)
     assert len(kept) == 3
+
+
+def test_turn_onto_leaves_on_heading_and_respects_radius():
+    v = paths.resample(_zigzag(c=3), 200)
+    h = np.array([0.0, 1.0, 0.0])  # 90 degrees off the paths' direction
+    out, ok = paths.turn_onto(v, h, 0.5)
+    assert ok.all()
+    assert np.allclose(out[:, 0], v[:, 0]) and np.allclose(out[:, -1], v[:, -1])
+    d = out[:, 1] - out[:, 0]
+    assert np.all(d @ h / np.linalg.norm(d, axis=-1) > 0.99)
+    sm, good = paths.smooth(out, 1 / 0.5, None, heading=h)
+    assert good.any()
+    chk = np.concatenate([sm[:, :1] - h * 0.02, sm], axis=1)
+    assert np.all(paths.turn_curvature(chk)[good] <= 2.0)

@@ -12,6 +12,8 @@ from taichi_porous.planning.prediction import Slabs, mark_radius, windows
 runtime.init("cpu")
 GRID = Grid.from_bounds([0, 0, 0], [4, 4, 0], cells=[40, 40, 1])
 SEP = 0.25
+SLABS = Slabs.cover(24.0, 0.1, 16)
+OCC = Occupancy(GRID, SLABS.count)  # one instance: kernels compile once
 
 
 def _family(rng, count):
@@ -35,7 +37,8 @@ def _profile(rng, L, t0, T, v_min, v_max, dt):
     for lam in np.linspace(0, 1, 41):
         v = base + lam * (v_max - base)
         s = np.concatenate([[0], np.cumsum(v * dt)])
-        if s[-1] >= L and np.searchsorted(s, L) * dt <= T - t0 + 1e-9:
+        i = int(np.searchsorted(s, L))
+        if i < len(s) and (i - 1) * dt + (L - s[i - 1]) / v[i - 1] <= T - t0 + 1e-9:
             return t0 + np.arange(len(s)) * dt, np.minimum(s, L)
     raise AssertionError("unreachable: the candidate is feasible at v_max")
 
@@ -54,10 +57,11 @@ def test_every_admissible_trajectory_stays_inside_dilated_prediction_set(seed, v
     fam = _family(rng, 3)
     t0 = 0.0
     T = t0 + fam.length.max() / v_max * slack
-    slabs = Slabs.cover(T + 1.0, 0.1, 16)
+    slabs = SLABS
+    assert T + 1.0 <= slabs.edges[-1]
     win = windows(fam, slabs, t0, T, v_min, v_max)
     radius = mark_radius(SEP, float(fam.arc_step.max()), v_max, 1.0, 0.1)
-    occ = Occupancy(GRID, slabs.count)
+    occ = OCC
     occ.reset()
     occ.clear_scratch()
     arc = (fam.arc_step[:, None] * np.arange(80)[None, :]).astype(np.float32)

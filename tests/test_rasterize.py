@@ -53,8 +53,6 @@ def assert_exact(mask, dist, radius, grid):
     assert mask.shape == grid.shape and mask.dtype == bool
     assert mask[dist <= radius].all(), "a cell within the radius is free (not conservative)"
     assert (dist[mask] <= radius + tol(grid)).all(), "a cell beyond the radius is solid"
-    centres = grid.centers()
-    return centres
 
 
 def random_boxes(rng, grid, n):
@@ -202,22 +200,34 @@ def test_box_mesh_dilated_is_bracketed():
 
 
 def test_courtyard_open_to_the_sky_stays_free():
-    walls = box_mesh(LO, HI, ("bottom", "top"))
-    got = R.triangles_solid(GRID_T, walls, 0.0)
-    shell = R.boxes(GRID_T, [LO], [HI], 0.0) & ~R.boxes(GRID_T, [np.add(LO, 0.8)], [np.subtract(HI, 0.8)], 0.0)
-    inner = R.boxes(GRID_T, [np.add(LO, 0.8)], [np.subtract(HI, (0.8, 0.8, -5))], 0.0)
-    assert got[shell & (got | True)].sum() > 0
-    assert not got[inner].any(), "the inside of roofless walls is reachable from above"
+    """Roofless walls: only the cells the walls touch are solid; the inside fills from above."""
+    got = R.triangles_solid(GRID_T, box_mesh(LO, HI, ("bottom", "top")), 0.0)
+    lo, hi = cell_boxes(GRID_T)
+    on_wall = np.zeros(GRID_T.shape, bool)
+    for a in (0, 1):
+        for w in (LO[a], HI[a]):
+            on_wall |= (lo[..., a] <= w) & (w <= hi[..., a])
+    want = R.boxes(GRID_T, [LO], [HI], 0.0) & on_wall
+    assert np.array_equal(got, want)
 
 
-def test_building_cut_by_domain_edge_or_top_is_still_filled():
-    """The flood runs on a padded grid: a building leaving the domain sideways or through the
-    top must not be entered from the domain's own boundary."""
-    sideways = box_mesh((LO[0], LO[1], 0.0), (GRID_T.hi[0] + 3.3, HI[1], HI[2]), ("bottom",))
-    tall = box_mesh((LO[0], LO[1], 0.0), (HI[0], HI[1], GRID_T.hi[2] + 40.0), ("bottom",))
-    for mesh in (sideways, tall):
-        lo, hi = mesh.reshape(-1, 3).min(0), mesh.reshape(-1, 3).max(0)
-        assert np.array_equal(R.triangles_solid(GRID_T, mesh, 0.0), R.boxes(GRID_T, [lo], [hi], 0.0))
+@pytest.mark.parametrize("beyond", [1.1, 3.3, 40.0])
+@pytest.mark.parametrize("where", ["east", "west", "top", "planar-east"])
+def test_building_cut_by_domain_edge_or_top_is_still_filled(where, beyond):
+    """A building leaving the domain sideways or through the top (within the padded working grid
+    or beyond it: then a lid closes it) must not be entered from the domain's own boundary."""
+    lo, hi = [LO[0], LO[1], 0.0], [HI[0], HI[1], HI[2]]
+    grid = GRID_T
+    if where.endswith("east"):
+        hi[0] = GRID_T.hi[0] + beyond
+    elif where == "west":
+        lo[0] = GRID_T.lo[0] - beyond
+    else:
+        hi[2] = GRID_T.hi[2] + beyond
+    if where.startswith("planar"):
+        grid = Grid.from_bounds(GRID_T.lo, (*GRID_T.hi[:2], 0.0), cells=(24, 22, 1))
+    mesh = box_mesh(lo, hi, ("bottom",) if grid is GRID_T else ("bottom", "top"))
+    assert np.array_equal(R.triangles_solid(grid, mesh, 0.0), R.boxes(grid, [lo], [hi], 0.0))
 
 
 def test_planar_mesh_gives_its_footprint():
@@ -229,6 +239,7 @@ def test_planar_mesh_gives_its_footprint():
 def test_mesh_outside_domain_is_empty_and_obstacles_outside_reach_in():
     far = box_mesh((100, 100, 0), (101, 101, 1))
     assert not R.triangles_solid(GRID_T, far, 2.0).any()
-    near = box_mesh((GRID_T.hi[0] + 0.3, 2, 0), (GRID_T.hi[0] + 2, 4, 3))  # just beyond +x
-    got = R.triangles_solid(GRID_T, near, 0.8)
-    assert got[-1].any() and not got[:-3].any()
+    lo, hi = (GRID_T.hi[0] + 0.3, 2, 0), (GRID_T.hi[0] + 2, 4, 3)  # just beyond +x
+    got = R.triangles_solid(GRID_T, box_mesh(lo, hi), 0.6)
+    assert np.all(got >= R.boxes(GRID_T, [lo], [hi], 0.6))
+    assert got[-1].any() and not got[:-2].any()

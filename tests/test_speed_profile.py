@@ -131,6 +131,22 @@ def test_hover_waits_out_a_blocked_slab():
     assert not slow.feasible[0] and slow.first_blocked[0] == 1
 
 
+@pytest.mark.parametrize("behind, feasible", [(1, False), (0, True)])
+def test_vertex_just_behind_counts(behind, feasible):
+    # Exactly 2 vertices per step: the flyer is at vertex 2 when slab 1 starts, so the segment
+    # 1-2 it sits on is blocked by vertex 1 but not by vertex 0.
+    p = 7
+    forb = np.zeros((1, 3, p), bool)
+    forb[0, 1, behind] = True
+    res = speed_profiles(forb, np.array([p], np.int32), np.array([1.0], np.float32),
+                         np.array([0.0, 1.0, 2.0, 3.0]), np.array([0, 1, 2], np.int32), 2.0, 2.0, hold=False)
+    assert res.feasible[0] == feasible
+    if feasible:
+        assert res.node_index[0].tolist() == [0, 2, 4, 6]
+    else:
+        assert res.first_blocked[0] == 1
+
+
 def test_hold_requires_free_goal_after_arrival():
     p = 6
     forb = np.zeros((1, 3, p), bool)

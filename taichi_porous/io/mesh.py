@@ -1,8 +1,10 @@
 """Triangle meshes (OBJ, PLY, STL) -> world-frame triangle soups (m).
 
-Read with ``open3d.io.read_triangle_model`` (Assimp), which triangulates polygonal faces;
-``open3d.io.read_triangle_mesh`` silently drops them (it keeps 442 of the 9,308 triangles of the
-shipped Berlin LoD2 tile). Every sub-mesh of the model is kept; materials are ignored.
+Read with ``open3d.io.read_triangle_model`` (Assimp), which triangulates polygonal faces, and with
+``open3d.io.read_triangle_mesh`` (Open3D's own readers), keeping whichever yields more triangles:
+the native OBJ reader silently drops polygonal faces (it keeps 442 of the 9,308 triangles of the
+shipped Berlin LoD2 tile), while this build's Assimp reads no PLY. Every sub-mesh is kept;
+materials are ignored.
 
 Axes. ``up`` names the mesh axis that points up; the mesh is turned by a proper rotation (no
 mirroring) so that axis becomes world z:
@@ -39,6 +41,19 @@ def to_world(vertices, up: str = "z", scale: float = 1.0, offset=(0.0, 0.0, 0.0)
     return v @ _ROTATIONS[up].T * float(scale) + np.asarray(offset, dtype=np.float64)
 
 
+def _triangles(path: Path, key: str, meshes) -> list[np.ndarray]:
+    """(T_i, 3, 3) vertex triples of each open3d TriangleMesh that has triangles."""
+    out = []
+    for mesh in meshes:
+        v = np.asarray(mesh.vertices, dtype=np.float64)
+        f = np.asarray(mesh.triangles, dtype=np.int64)
+        if len(f) and len(v):
+            if f.min() < 0 or f.max() >= len(v):
+                raise InputError(path, key, str(path), "a mesh whose faces index its vertices")
+            out.append(v[f])
+    return out
+
+
 def load_triangles(path, up: str = "z", scale: float = 1.0, offset=(0.0, 0.0, 0.0), *,
                    key: str = "path") -> np.ndarray:
     """All triangles of a mesh file in the world frame: (T, 3, 3) float64 (m).
@@ -61,15 +76,9 @@ def load_triangles(path, up: str = "z", scale: float = 1.0, offset=(0.0, 0.0, 0.
     import open3d as o3d  # heavy import (about 1 s): only when a mesh is really read
 
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        model = o3d.io.read_triangle_model(str(path))
-    tris = []
-    for info in model.meshes:
-        v = np.asarray(info.mesh.vertices, dtype=np.float64)
-        f = np.asarray(info.mesh.triangles, dtype=np.int64)
-        if len(f) and len(v):
-            if f.min() < 0 or f.max() >= len(v):
-                raise InputError(path, key, str(path), "a mesh whose faces index its vertices")
-            tris.append(v[f])
+        model = [info.mesh for info in o3d.io.read_triangle_model(str(path)).meshes]
+        native = [o3d.io.read_triangle_mesh(str(path))]
+    tris = max(_triangles(path, key, model), _triangles(path, key, native), key=lambda ts: sum(map(len, ts)))
     if not tris:
         raise InputError(path, key, str(path), "a mesh with at least one triangle (none could be read)")
     tris = np.concatenate(tris)

@@ -106,23 +106,3 @@ def read(path) -> Plan:
         raise InputError(path, "agents", str(e)[:60], "a list of agents with id and positions") from None
     return Plan(doc.get("scenario", ""), doc.get("method", ""), doc.get("status", ""), time, tuple(agents),
                 tuple(doc.get("failures", ())), doc.get("metrics", {}), doc.get("software", {}))
-
-
-def write_csv(plan: Plan, path) -> None:
-    """CSV ``t,agent,x,y,z,vx,vy,vz,heading``: one row per agent and sample where present; velocity is
-    that of the segment starting at the sample (m/s, zero at the last), heading atan2(vy, vx) in
-    radians (east = 0, counter-clockwise)."""
-    lines = ["t,agent,x,y,z,vx,vy,vz,heading"]
-    t = plan.time
-    for a in plan.agents:
-        p = a.positions
-        v = np.zeros_like(p)
-        if len(t) > 1:
-            v[:-1] = np.diff(p, axis=0) / np.diff(t)[:, None]
-        v = np.where(np.isfinite(v), v, 0.0)
-        heading = np.arctan2(v[:, 1], v[:, 0])
-        ok = np.all(np.isfinite(p), axis=1)
-        for k in np.flatnonzero(ok):
-            x, y, z = p[k]
-            lines.append(f"{t[k]:.6g},{a.id},{x:.6f},{y:.6f},{z:.6f},{v[k,0]:.6f},{v[k,1]:.6f},{v[k,2]:.6f},{heading[k]:.6f}")
-    write_text(path, "\n".join(lines) + "\n")

@@ -10,6 +10,12 @@ vertices at arc lengths ``arc[c, v]`` (m), uniform spacing ``ds_c = arc[c, n-1] 
 
 The extra vertex on each side covers the segments between vertices; the caller folds ds,
 separation and any other margin into ``radius``. Planar grids (nz == 1) measure distance in xy.
+Distances are evaluated in the runtime precision (f32 by default), so a cell within rounding of
+the sphere may go either way: margins belong in ``radius``.
+
+Marking runs one thread per (candidate, vertex): it scans the K windows, then walks the (i, j)
+columns of its ball, writing one contiguous run of z cells per column for each active slab. The
+box of everything marked is kept, so ``add_scratch`` and ``clear_scratch`` touch only that box.
 
 Memory is O(K * cells) whatever the number of agents: one count grid ``count[k, i, j, l]`` (int16
 by default: exact while at most 32767 agents are added, which ``add_scratch`` enforces) and one
@@ -223,32 +229,37 @@ class Occupancy:
                     ti.atomic_max(self.box[5], j1)
                     ti.atomic_min(self.box[6], l0)
                     ti.atomic_max(self.box[7], l1)
-                    for k in range(k0, k1 + 1):
-                        if self._slab_active(win, c, k, s, ds):
-                            for i, j, l in ti.ndrange((i0, i1 + 1), (j0, j1 + 1), (l0, l1 + 1)):
-                                dx = o[0] + (i + 0.5) * h[0] - x[0]
-                                dy = o[1] + (j + 0.5) * h[1] - x[1]
-                                d2 = dx * dx + dy * dy
-                                if ti.static(not self._planar):
-                                    dz = o[2] + (l + 0.5) * h[2] - x[2]
-                                    d2 += dz * dz
-                                if d2 <= r2:
-                                    # Every writer stores 1: the race is benign.
-                                    self.scratch[k, i, j, l] = ti.u8(1)
+                    for i, j in ti.ndrange((i0, i1 + 1), (j0, j1 + 1)):
+                        dx = o[0] + (i + 0.5) * h[0] - x[0]
+                        dy = o[1] + (j + 0.5) * h[1] - x[1]
+                        rest = r2 - dx * dx - dy * dy
+                        if rest >= 0:
+                            # The ball meets this (i, j) column in one run of cells: no per-cell test.
+                            la, lb = 0, 0
+                            if ti.static(not self._planar):
+                                la, lb = self._axis_range(x[2], ti.sqrt(rest), 2)
+                            for k in range(k0, k1 + 1):
+                                if self._slab_active(win, c, k, s, ds):
+                                    for l in range(la, lb + 1):
+                                        # Every writer stores 1: the race is benign.
+                                        self.scratch[k, i, j, l] = ti.u8(1)
 
     @ti.kernel
     def _add(self, sign: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32,
              j1: ti.i32, l0: ti.i32, l1: ti.i32):
-        for k, i, j, l in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1), (l0, l1 + 1)):
-            # One thread per cell: a plain read-modify-write, no atomic needed.
-            c = ti.cast(self.count[k, i, j, l], ti.i32) + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
-            self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
+        # Parallel over (k, i, j) columns, a contiguous serial run over l: each cell has one
+        # writer, so a plain read-modify-write, no atomic.
+        for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
+            for l in range(l0, l1 + 1):
+                c = ti.cast(self.count[k, i, j, l], ti.i32) + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
+                self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
 
     @ti.kernel
     def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32,
                l0: ti.i32, l1: ti.i32):
-        for k, i, j, l in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1), (l0, l1 + 1)):
-            self.scratch[k, i, j, l] = ti.u8(0)
+        for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
+            for l in range(l0, l1 + 1):
+                self.scratch[k, i, j, l] = ti.u8(0)
 
     @ti.kernel
     def _forbidden(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),

@@ -16,8 +16,11 @@ the obstacle is set, so a point of an unset cell is provably farther than r from
   non-surface cells by face steps that never go up; everything else is solid; then ``dilate``.
   Never stepping up is what keeps an open-bottom building filled: its inside is reachable only
   through the hole in its base. The price: a pocket open only downwards counts as solid
-  (conservative). The flood runs on a grid padded beyond the domain (aligned with its cells) so that
-  a building cut by the domain edge, or taller than the domain, is still closed.
+  (conservative). The flood runs on a grid padded beyond the domain (aligned with its cells, pads
+  capped at a quarter of each axis) so that a building cut by the domain edge, or taller than the
+  domain, is still closed; what lies beyond the pads is projected onto the padded grid's faces as a
+  lid, so the flood never starts inside a cut building (a covered space open only towards such a
+  face then counts as solid: conservative again).
 
 Planar grids (nz == 1) ignore z: boxes and cylinders cover the plane whatever their z, triangles are
 projected onto the plane (a mesh gives its footprint), spheres are cut by the plane: a cell is set
@@ -160,6 +163,12 @@ def _stamp_kernel(kind: ti.template(), planar: ti.template(), prm: _ND2, rng: _N
 
 
 @ti.kernel
+def _clear_kernel(mask: _ND3):
+    for I in ti.grouped(mask):
+        mask[I] = ti.u8(0)
+
+
+@ti.kernel
 def _seed_kernel(surf: _ND3, ext: _ND3, planar: ti.template()):
     """Exterior seeds: non-surface cells on the x/y sides and (3D) the top layer."""
     nx, ny, nz = ext.shape[0], ext.shape[1], ext.shape[2]
@@ -269,7 +278,7 @@ class _Buffers:
         return self._d2
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=8)  # domain, padded working grid, lids
 def _buffers(shape: tuple[int, int, int]) -> _Buffers:
     return _Buffers(shape)
 
@@ -298,12 +307,11 @@ def _radius(radius) -> float:
 
 def _index_ranges(grid: Grid, lo: np.ndarray, hi: np.ndarray, pad: float) -> np.ndarray:
     """(P, 6) int32 (i0, i1, j0, j1, k0, k1): every cell whose box may come within ``pad`` of the
-    world bounds [lo, hi] (P, 3), with one cell of margin against rounding, clipped to the grid."""
+    world bounds [lo, hi] (P, 3) (with twice the kernels' slack), clipped to the grid."""
     o, h, n = grid.lo, np.asarray(grid.spacing), np.asarray(grid.shape)
-    a = np.floor((lo - pad - o) / h) - 1
-    b = np.floor((hi + pad - o) / h) + 2
-    a = np.clip(a, 0, n).astype(np.int64)
-    b = np.clip(b, 0, n).astype(np.int64)
+    reach = pad + 2 * _eps(grid)
+    a = np.clip(np.floor((lo - reach - o) / h), 0, n).astype(np.int64)
+    b = np.clip(np.floor((hi + reach - o) / h) + 1, 0, n).astype(np.int64)
     if grid.planar:
         a[:, 2], b[:, 2] = 0, 1
     return np.stack([a[:, 0], b[:, 0], a[:, 1], b[:, 1], a[:, 2], b[:, 2]], axis=1)
@@ -337,7 +345,7 @@ def _stamp(buf: _Buffers, grid: Grid, kind: int, prm: np.ndarray, lo: np.ndarray
 def _primitive_mask(grid: Grid, kind: int, prm: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                     radius: float) -> np.ndarray:
     buf = _buffers(tuple(grid.shape))
-    buf.mask.fill(0)
+    _clear_kernel(buf.mask)
     if len(prm):
         _stamp(buf, grid, kind, prm, lo, hi, radius)
     return buf.mask.to_numpy().astype(bool)
@@ -385,10 +393,8 @@ def spheres(grid: Grid, centers, radii, radius: float = 0.0) -> np.ndarray:
     if np.any(radii < 0):
         raise ValueError("radii: expected values >= 0")
     lo, hi = centers - radii[:, None], centers + radii[:, None]
-    o = grid.lo.copy()
-    if grid.planar:
-        o[2] = grid.origin[2]  # kernel puts the plane at the middle of the nominal cell: z_plane
-    prm = np.column_stack([centers - o, radii, np.zeros((len(centers), 2))])
+    # planar: the kernel puts the plane mid-way up the nominal cell, i.e. at z_plane
+    prm = np.column_stack([centers - grid.lo, radii, np.zeros((len(centers), 2))])
     return _primitive_mask(grid, SPHERE, prm, lo, hi, _radius(radius))
 
 
@@ -410,18 +416,17 @@ def dilate(mask, grid: Grid, radius: float) -> np.ndarray:
 def _dilate_loaded(buf: _Buffers, grid: Grid, r: float) -> None:
     """Dilate ``buf.mask`` in place by r > 0 (three separable min-plus passes, two when planar)."""
     d_a, d_b = buf.d2
-    axes = range(grid.ndim)
+    slack = _eps(grid)
     src = None
-    for n, a in enumerate(axes):
+    for n, a in enumerate(range(grid.ndim)):
         h = float(grid.spacing[a])
-        reach = int(math.floor(r / h + SLACK)) + 1  # offsets with (|d| - 1) h <= r
+        reach = int(math.floor((r + slack) / h)) + 1  # offsets with (|d| - 1) h <= r + slack
         dst = d_a if n % 2 == 0 else d_b
         if src is None:
             _dilate_first(buf.mask, dst, a, reach, h)
         else:
             _dilate_next(src, dst, a, reach, h)
         src = dst
-    slack = _eps(grid)
     _threshold_kernel(src, (r + slack) ** 2, buf.mask)
 
 
@@ -483,20 +488,13 @@ def triangles_solid(grid: Grid, tris, radius: float = 0.0) -> np.ndarray:
     if not close.any():
         return np.zeros(grid.shape, bool)
     work, pad = _working_grid(grid, tlo[close].min(axis=0), thi[close].max(axis=0), r)
-    # everything over the working grid counts, far walls of cut buildings included
-    wlo, whi = work.lo, work.hi
-    over = np.all((tlo[:, :ax] <= whi[:ax]) & (thi[:, :ax] >= wlo[:ax]), axis=1)
     buf = _buffers(tuple(work.shape))
-    buf.mask.fill(0)
-    if ax == 3:
-        above = over & (thi[:, 2] > whi[2])
-        over &= tlo[:, 2] <= whi[2]
+    _clear_kernel(buf.mask)
     o = work.lo.copy()
     if work.planar:
         o[2] = 0.0  # z unused when planar
-    _stamp(buf, work, TRIANGLE, (tris[over] - o).reshape(-1, 9), tlo[over], thi[over], 0.0)
-    if ax == 3 and above.any():
-        _close_top(buf, work, tris[above], tlo[above], thi[above])
+    _stamp(buf, work, TRIANGLE, (tris - o).reshape(-1, 9), tlo, thi, 0.0)  # clipped to the grid
+    _close_faces(buf, work, tris, tlo, thi)
     _flood_interior(buf, work.planar)
     if r > 0:
         _dilate_loaded(buf, work, r)
@@ -505,15 +503,37 @@ def triangles_solid(grid: Grid, tris, radius: float = 0.0) -> np.ndarray:
     return full[pad[0]:pad[0] + nx, pad[1]:pad[1] + ny, pad[2]:pad[2] + nz].astype(bool)
 
 
-def _close_top(buf: _Buffers, work: Grid, tris: np.ndarray, tlo: np.ndarray, thi: np.ndarray) -> None:
-    """Triangles that rise above the working grid (capped pad) put a lid on its top layer: their
-    footprint becomes surface there, so the flood cannot drop into a building cut by the top."""
-    plane = Grid((work.origin[0], work.origin[1], 0.0), (work.spacing[0], work.spacing[1], 1.0),
-                 (work.shape[0], work.shape[1], 1))
-    o = np.array([plane.origin[0], plane.origin[1], 0.0])
-    lid_buf = _buffers(tuple(plane.shape))
-    lid_buf.mask.fill(0)
-    _stamp(lid_buf, plane, TRIANGLE, (tris - o).reshape(-1, 9), tlo, thi, 0.0)
+def _close_faces(buf: _Buffers, work: Grid, tris: np.ndarray, tlo: np.ndarray, thi: np.ndarray) -> None:
+    """Lids on the seeded faces of the working grid (x/y sides, 3D top). What lies beyond a face
+    (buildings beyond the capped pad) is projected onto it and its cells there become surface, so
+    the flood never starts inside a building that the working grid cuts. Conservative: a covered
+    space open only towards such a face counts as solid."""
+    faces = [(a, side) for a in range(work.ndim) for side in ((-1, 1) if a < 2 else (1,))]
+    wlo, whi = work.lo, work.hi
+    lids = []
+    for a, side in faces:
+        beyond = thi[:, a] > whi[a] if side > 0 else tlo[:, a] < wlo[a]
+        if beyond.any():
+            lids.append((a, side, beyond))
+    if not lids:
+        return
     full = buf.mask.to_numpy()
-    full[:, :, -1] |= lid_buf.mask.to_numpy()[:, :, 0]
+    for a, side, beyond in lids:
+        # the face as a planar grid over the other world axes (u, v); a planar grid's side face is
+        # a line of cells, a planar grid of one row (v: a dummy axis with every point at 0.5)
+        u, v = [b for b in range(3) if b != a] if work.ndim == 3 else (1 - a, None)
+        t = np.zeros((int(beyond.sum()), 3, 3))
+        t[:, :, 0] = tris[beyond][:, :, u] - wlo[u]
+        t[:, :, 1] = tris[beyond][:, :, v] - wlo[v] if v is not None else 0.5
+        shape = (work.shape[u], work.shape[v] if v is not None else 1, 1)
+        plane = Grid((0.0, 0.0, 0.0), (work.spacing[u], work.spacing[v] if v is not None else 1.0, 1.0), shape)
+        lid_buf = _buffers(shape)
+        _clear_kernel(lid_buf.mask)
+        _stamp(lid_buf, plane, TRIANGLE, t.reshape(-1, 9), t.min(axis=1), t.max(axis=1), 0.0)
+        lid = lid_buf.mask.to_numpy()[:, :, 0]
+        layer = [slice(None)] * 3
+        layer[a] = -1 if side > 0 else 0
+        if v is None:
+            lid, layer[2] = lid[:, 0], 0
+        full[tuple(layer)] |= lid
     buf.mask.from_numpy(full)

@@ -17,9 +17,10 @@ tau_m (n_0 = 0) and moves it at constant speed within each step:
 
 Speed bounds are tested in vertex units with a tolerance of 1e-9 vertex (``_EPS``).
 
-Search: one Taichi thread per candidate propagates the reachable set of vertices node by node
-(bit-packed, one u32 word per 32 vertices per node, kept for backtracking); a step is O(P) with
-a prefix sum of the current set. The earliest arrival step wins. Backtracking then takes, at each
+Search: one Taichi thread per candidate propagates the reachable set of vertices node by node,
+bit-packed (one u32 word per 32 vertices per node, kept for backtracking: C (M+1) P / 8 bytes)
+with its index span. A step costs O(span + v_max dt / ds) through a prefix sum of the current
+set, never more than O(P). The earliest arrival step wins. Backtracking then takes, at each
 node, the admissible predecessor closest to the uniform-progress index ``n' (tau_j - tau_0) /
 (tau_{j+1} - tau_0)`` (ties: the smaller index), which keeps speeds even and is deterministic.
 """
@@ -51,54 +52,81 @@ class SpeedProfiles:
     first_blocked: np.ndarray
 
 
+@ti.func
+def _bit(reach: ti.template(), c, m, n):
+    return (reach[c, m, n >> 5] >> ti.u32(n & 31)) & ti.u32(1)
+
+
 @ti.kernel
 def _search(forb: ti.types.ndarray(dtype=ti.u8, ndim=3), cnt: ti.types.ndarray(dtype=ti.i32, ndim=1),
             amin: ti.types.ndarray(dtype=ti.i32, ndim=2), amax: ti.types.ndarray(dtype=ti.i32, ndim=2),
             slab: ti.types.ndarray(dtype=ti.i32, ndim=1), goal_ok: ti.types.ndarray(dtype=ti.u8, ndim=2),
             frac: ti.types.ndarray(dtype=ti.f32, ndim=1), reach: ti.types.ndarray(dtype=ti.u32, ndim=3),
-            pre: ti.types.ndarray(dtype=ti.i32, ndim=2), node: ti.types.ndarray(dtype=ti.i32, ndim=2),
-            arrive: ti.types.ndarray(dtype=ti.i32, ndim=1), blocked: ti.types.ndarray(dtype=ti.i32, ndim=1),
-            n_cand: ti.i32, steps: ti.i32):
+            span: ti.types.ndarray(dtype=ti.i32, ndim=3), pre: ti.types.ndarray(dtype=ti.i32, ndim=2),
+            node: ti.types.ndarray(dtype=ti.i32, ndim=2), arrive: ti.types.ndarray(dtype=ti.i32, ndim=1),
+            blocked: ti.types.ndarray(dtype=ti.i32, ndim=1), n_cand: ti.i32, steps: ti.i32):
+    """One thread per candidate. R_m is stored as bits of reach[c, m] valid on span[c, m] = [lo, hi]
+    (bits outside the span are stale and never read); pre[c, i] = |R_m & [span_lo, i)|."""
     for c in range(n_cand):
         goal = cnt[c] - 1
-        for w in range((goal + 31) // 32):
-            reach[c, 0, w] = ti.u32(0)
         reach[c, 0, 0] = ti.u32(1)  # R_0 = {0}
+        span[c, 0, 0] = 0
+        span[c, 0, 1] = 0
         arrived = -1
         empty = -1
         m = 0
-        # ---- forward: R_{m+1}[n'] = some n in R_m with n' - b <= n <= n' - a and
-        # vertices [n-1, n'+1] free; with f = last forbidden vertex <= n'+1 that is n >= f + 2
-        # (n >= 0 if there is none). Prefix sums of R_m make each n' O(1).
         while m < steps and arrived < 0 and empty < 0:
             k = slab[m]
             a = amin[c, m]
             b = amax[c, m]
-            f = -1
-            if forb[c, k, 0] != 0:
-                f = 0
-            pre[c, 0] = 0
-            word = ti.u32(0)
-            nonempty = 0
-            for n2 in range(goal):
-                bit = ti.cast((reach[c, m, n2 >> 5] >> ti.u32(n2 & 31)) & ti.u32(1), ti.i32)
-                pre[c, n2 + 1] = pre[c, n2] + bit
-                if forb[c, k, n2 + 1] != 0:
-                    f = n2 + 1
-                lo = ti.max(n2 - b, 0 if f < 0 else f + 2)
-                hi = n2 - a
-                if lo <= hi and pre[c, hi + 1] > pre[c, lo]:
-                    word |= ti.u32(1) << ti.u32(n2 & 31)
-                    nonempty = 1
-                if (n2 & 31) == 31 or n2 == goal - 1:
-                    reach[c, m + 1, n2 >> 5] = word
-                    word = ti.u32(0)
-            # Arrival: n in R_m, N - n <= b, vertices [n-1, N] free (f is now the last forbidden <= N).
-            lo = ti.max(goal - b, 0 if f < 0 else f + 2)
-            if goal_ok[c, k] != 0 and lo <= goal - 1 and pre[c, goal] > pre[c, lo]:
-                arrived = m
-            elif nonempty == 0:
-                empty = m
+            r0 = span[c, m, 0]
+            r1 = span[c, m, 1]
+            pre[c, r0] = 0
+            for i in range(r0, r1 + 1):
+                pre[c, i + 1] = pre[c, i] + ti.cast(_bit(reach, c, m, i), ti.i32)
+            # Arrival from n in R_m: N - n <= b and vertices [n-1, N] free. Only a forbidden
+            # vertex at or above max(r0, N - b) - 1 can matter, so the scan stops there.
+            lo = ti.max(goal - b, r0)
+            if goal_ok[c, k] != 0 and lo <= r1:
+                i = goal
+                while i >= ti.max(lo - 1, 0):
+                    if forb[c, k, i] != 0:
+                        lo = ti.max(lo, i + 2)
+                        break
+                    i -= 1
+                if lo <= r1 and pre[c, r1 + 1] > pre[c, lo]:
+                    arrived = m
+            if arrived < 0:
+                # Ordinary step: n' in R_{m+1} iff some n in R_m with n' - b <= n <= n' - a and
+                # vertices [n-1, n'+1] free; with f the last forbidden vertex <= n'+1 that is
+                # n >= f + 2. f only matters from r0 - 1 up, so it starts there.
+                q0 = r0 + a
+                q1 = ti.min(r1 + b, goal - 1)
+                f = -1
+                for i in range(ti.max(r0 - 1, 0), ti.min(q0, goal) + 1):
+                    if forb[c, k, i] != 0:
+                        f = i
+                s0 = goal
+                s1 = -1
+                word = ti.u32(0)
+                for n2 in range(q0, q1 + 1):
+                    if forb[c, k, n2 + 1] != 0:
+                        f = n2 + 1
+                    lo2 = ti.max(n2 - b, r0)
+                    if f >= 0:
+                        lo2 = ti.max(lo2, f + 2)
+                    hi2 = ti.min(n2 - a, r1)
+                    if lo2 <= hi2 and pre[c, hi2 + 1] > pre[c, lo2]:
+                        word |= ti.u32(1) << ti.u32(n2 & 31)
+                        s0 = ti.min(s0, n2)
+                        s1 = n2
+                    if (n2 & 31) == 31 or n2 == q1:
+                        reach[c, m + 1, n2 >> 5] = word
+                        word = ti.u32(0)
+                if s1 < 0:
+                    empty = m
+                span[c, m + 1, 0] = s0
+                span[c, m + 1, 1] = s1
             m += 1
         arrive[c] = arrived
         blocked[c] = empty
@@ -107,16 +135,15 @@ def _search(forb: ti.types.ndarray(dtype=ti.u8, ndim=3), cnt: ti.types.ndarray(d
         if arrived >= 0:
             for j in range(arrived + 1, steps + 1):
                 node[c, j] = goal
-            # ---- backtrack: admissible predecessor closest to uniform progress.
+            # Backtrack: the admissible predecessor closest to uniform progress.
             n2 = goal
             j = arrived
             while j >= 0:
                 k = slab[j]
-                b = amax[c, j]
-                hi = n2 - amin[c, j]
+                hi = ti.min(n2 - amin[c, j], span[c, j, 1])
                 if j == arrived:
-                    hi = goal - 1
-                lo = ti.max(n2 - b, 0)
+                    hi = ti.min(goal - 1, span[c, j, 1])
+                lo = ti.max(n2 - amax[c, j], span[c, j, 0])
                 i = ti.min(n2 + 1, goal)
                 while i >= ti.max(lo - 1, 0):
                     if forb[c, k, i] != 0:
@@ -127,7 +154,7 @@ def _search(forb: ti.types.ndarray(dtype=ti.u8, ndim=3), cnt: ti.types.ndarray(d
                 best = -1
                 dist = ti.f32(3.0e38)
                 for n in range(lo, hi + 1):
-                    if (reach[c, j, n >> 5] >> ti.u32(n & 31)) & ti.u32(1) != 0:
+                    if _bit(reach, c, j, n) != 0:
                         d = ti.abs(ti.cast(n, ti.f32) - target)
                         if d < dist:
                             dist = d
@@ -137,13 +164,13 @@ def _search(forb: ti.types.ndarray(dtype=ti.u8, ndim=3), cnt: ti.types.ndarray(d
                 j -= 1
 
 
-@ti.data_oriented
 class _Workspace:
     """Device buffers of the search, grown on demand and reused across calls."""
 
     def __init__(self) -> None:
         self.shape = (0, 0, 0)
         self.reach = None
+        self.span = None
         self.pre = None
 
     def get(self, n_cand: int, nodes: int, verts: int):
@@ -152,11 +179,12 @@ class _Workspace:
             self.shape = tuple(max(n, h) for n, h in zip(need, self.shape))
             c, m, p = self.shape
             self.reach = ti.ndarray(ti.u32, shape=(c, m, (p + 31) // 32))
+            self.span = ti.ndarray(ti.i32, shape=(c, m, 2))
             self.pre = ti.ndarray(ti.i32, shape=(c, p + 1))
-        return self.reach, self.pre
+        return self.reach, self.span, self.pre
 
 
-_workspace = None
+_workspace = _Workspace()
 
 
 def _check(forbidden, count, arc_step, node_times, slab_of_step, v_min, v_max):
@@ -190,7 +218,6 @@ def speed_profiles(forbidden, count, arc_step, node_times, slab_of_step, v_min: 
     node_times: (M+1,) s; slab_of_step: (M,) int slab of each step; v_min, v_max: m/s;
     hold: the flyer stays at its goal after arrival (goal must stay free to slab K-1).
     """
-    global _workspace
     v_min, v_max = float(v_min), float(v_max)
     forb, cnt, ds, tau, slab = _check(forbidden, count, arc_step, node_times, slab_of_step, v_min, v_max)
     runtime.ensure()
@@ -211,16 +238,14 @@ def speed_profiles(forbidden, count, arc_step, node_times, slab_of_step, v_min: 
         goal_ok = np.ones((n_cand, n_slab), bool)
     frac = ((tau[:-1] - tau[0]) / (tau[1:] - tau[0])).astype(np.float32)
 
-    if _workspace is None:
-        _workspace = _Workspace()
-    reach, pre = _workspace.get(n_cand, steps + 1, forb.shape[2])
+    reach, span, pre = _workspace.get(n_cand, steps + 1, forb.shape[2])
     node = np.empty((n_cand, steps + 1), np.int32)
     arrive = np.empty(n_cand, np.int32)
     blocked = np.empty(n_cand, np.int32)
     if n_cand:
         _search(np.ascontiguousarray(forb).view(np.uint8), cnt, np.ascontiguousarray(amin),
                 np.ascontiguousarray(amax), slab, np.ascontiguousarray(goal_ok).view(np.uint8), frac,
-                reach, pre, node, arrive, blocked, n_cand, steps)
+                reach, span, pre, node, arrive, blocked, n_cand, steps)
 
     feasible = arrive >= 0
     arrival_time = np.full(n_cand, np.nan)
@@ -244,24 +269,13 @@ def best(profiles: SpeedProfiles, lengths) -> int:
     return int(idx[order[0]])
 
 
-def positions_at(vertices, arc_step: float, node_times, node_index, arrival_time: float, times) -> np.ndarray:
-    """(T, 3) positions (m) of one profile at ``times`` (T,) s.
-
-    vertices: (P, 3) polyline (NaN past the goal allowed); arc_step: its vertex spacing (m);
-    node_index: (M+1,) int from
-    ``SpeedProfiles.node_index[c]`` (goal = node_index[-1]); arrival_time: its arrival (s).
-    s(t) is piecewise linear through (tau_m, n_m ds) up to the arrival step and then to
-    (arrival_time, N ds); before tau_0 the result is NaN, from arrival on the goal vertex exactly.
-    """
-    verts = np.asarray(vertices, dtype=np.float64)
+def _knots(node_times, node_index, arrival_time: float, arc_step: float):
+    """Knots (t, s) of the piecewise-linear s(t) of one profile, and the goal vertex index."""
     tau = np.asarray(node_times, dtype=np.float64)
     nodes = np.asarray(node_index, dtype=np.int64)
-    t = np.asarray(times, dtype=np.float64)
     if nodes.shape != tau.shape or (nodes < 0).any():
         raise ValueError("node_index: expected the (M+1,) indices of a feasible profile")
     goal = int(nodes[-1])
-    if verts.ndim != 2 or verts.shape[1] != 3 or verts.shape[0] <= goal:
-        raise ValueError(f"vertices: expected (P, 3) with P > {goal}")
     m_arr = int(np.argmax(nodes == goal)) - 1  # arrival step
     if m_arr < 0 or not (tau[m_arr] < arrival_time <= tau[m_arr + 1] + 1e-9 * max(1.0, abs(tau[-1]))):
         raise ValueError("arrival_time is not inside the arrival step of node_index")
@@ -270,10 +284,34 @@ def positions_at(vertices, arc_step: float, node_times, node_index, arrival_time
         raise ValueError(f"arc_step must be finite and > 0, got {arc_step}")
     knot_t = np.append(tau[: m_arr + 1], arrival_time)
     knot_s = np.append(nodes[: m_arr + 1], goal) * ds
-    u = np.interp(t, knot_t, knot_s) / ds  # arc length s(t) in vertex units
+    return knot_t, knot_s, goal
+
+
+def arc_at(arc_step: float, node_times, node_index, arrival_time: float, times) -> np.ndarray:
+    """(T,) arc length s(t) (m) of one profile at ``times`` (T,) s: piecewise linear through
+    (tau_m, n_m ds) up to the arrival step, then (arrival_time, goal ds), constant after; s(tau_0) = 0
+    before tau_0."""
+    knot_t, knot_s, _ = _knots(node_times, node_index, arrival_time, arc_step)
+    return np.interp(np.asarray(times, dtype=np.float64), knot_t, knot_s)
+
+
+def positions_at(vertices, arc_step: float, node_times, node_index, arrival_time: float, times) -> np.ndarray:
+    """(T, 3) positions (m) of one profile at ``times`` (T,) s.
+
+    vertices: (P, 3) polyline (NaN past the goal allowed); arc_step: its vertex spacing (m);
+    node_index: (M+1,) int from ``SpeedProfiles.node_index[c]`` (goal = node_index[-1]);
+    arrival_time: its arrival (s). s(t) as ``arc_at``; before tau_0 the result is NaN, from
+    arrival on the goal vertex exactly.
+    """
+    verts = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(times, dtype=np.float64)
+    knot_t, knot_s, goal = _knots(node_times, node_index, arrival_time, arc_step)
+    if verts.ndim != 2 or verts.shape[1] != 3 or verts.shape[0] <= goal:
+        raise ValueError(f"vertices: expected (P, 3) with P > {goal}")
+    u = np.interp(t, knot_t, knot_s) / float(arc_step)  # arc length s(t) in vertex units
     seg = np.clip(np.floor(u).astype(np.int64), 0, max(goal - 1, 0))
     w = (u - seg)[:, None]
     out = verts[seg] * (1.0 - w) + verts[np.minimum(seg + 1, goal)] * w
     out[t >= arrival_time] = verts[goal]
-    out[t < tau[0]] = np.nan
+    out[t < knot_t[0]] = np.nan
     return out

@@ -25,6 +25,7 @@ import taichi as ti
 
 from .. import runtime
 from ..grid import Grid
+from .permeability import harmonic
 
 RUNNING = 0
 REACHED = 1  # the last point is the first one inside the goal ball
@@ -36,6 +37,8 @@ STATUS_NAMES = {REACHED: "reached", HIT_SOLID: "hit_solid", LEFT_DOMAIN: "left_d
                 STALLED: "stalled", TOO_LONG: "too_long"}
 
 STALL_RELATIVE = 1e-7  # |v| below this fraction of max |v| counts as stagnation
+_LANES_CPU = 4  # seeds a CPU thread integrates at once, see _trace_kernel
+_CHUNK_CPU = 64  # seeds a CPU thread takes per task: few idle lanes, still balanced
 _NO_PROGRESS = 1e-3  # an RK4 step shorter than this fraction of the arc step counts as stagnation
 
 _V3 = ti.types.vector(3, float)
@@ -51,15 +54,6 @@ def _check(name: str, a, shape: tuple, dtype=None) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------- velocity
-@ti.func
-def _harmonic(a, b):
-    s = a + b
-    r = 0.0
-    if s > 0:
-        r = 2.0 * a * b / s
-    return r
-
-
 @ti.kernel
 def _face_flux_kernel(kappa: _ND3, u: _ND3, h: _V3, axis: ti.template(), flux: _ND3):
     """flux[I] on the low face of cell I along ``axis``; faces 0 and n are walls."""
@@ -69,8 +63,8 @@ def _face_flux_kernel(kappa: _ND3, u: _ND3, h: _V3, axis: ti.template(), flux: _
         f = 0.0
         if 0 < I[axis] < n:
             a = I - e
-            kf = _harmonic(kappa[a], kappa[I])
-            f = -kf * (u[I] - u[a]) / h[axis]
+            du = ti.cast(u[I], ti.f64) - ti.cast(u[a], ti.f64)  # float64: u differs little per cell
+            f = -harmonic(kappa[a], kappa[I]) * ti.cast(du / h[axis], float)
         flux[I] = f
 
 
@@ -95,7 +89,7 @@ class DarcyVelocity:
         nx, ny, nz = grid.shape
         real = runtime.real_dtype()
         self._kappa = ti.ndarray(real, grid.shape)
-        self._u = ti.ndarray(real, grid.shape)
+        self._u = ti.ndarray(ti.f64, grid.shape)
         # Planar grids have no z faces; a zero (nx, ny, 2) buffer keeps one kernel signature.
         self._flux = (ti.ndarray(real, (nx + 1, ny, nz)), ti.ndarray(real, (nx, ny + 1, nz)),
                       ti.ndarray(real, (nx, ny, nz + 1)))
@@ -105,7 +99,7 @@ class DarcyVelocity:
     def _compute(self, kappa: np.ndarray, u: np.ndarray) -> None:
         real = runtime.np_real()
         self._kappa.from_numpy(_check("kappa", kappa, self.grid.shape, real))
-        self._u.from_numpy(_check("u", u, self.grid.shape, real))
+        self._u.from_numpy(_check("u", u, self.grid.shape, np.float64))
         h = ti.Vector(self.grid.spacing)
         for axis in range(self.grid.ndim):
             _face_flux_kernel(self._kappa, self._u, h, axis, self._flux[axis])
@@ -154,9 +148,11 @@ def _padded(shape, planar: bool) -> tuple[int, int, int]:
 
 
 @ti.kernel
-def _pack_kernel(src: _ND4, planar: ti.template(), dst: ti.types.ndarray(ndim=1)):
+def _pack_kernel(src: _ND4, planar: ti.template(), dst: ti.types.ndarray(ndim=1)) -> float:
+    """Fill the padded flat array from (nx, ny, nz, 3); returns max |v| (for the stall floor)."""
     n = ti.Vector([src.shape[0], src.shape[1], src.shape[2]])
     pad = ti.Vector([n[0] + 2, n[1] + 2, 1 if ti.static(planar) else n[2] + 2])
+    vmax2 = 0.0
     for i, j, k in ti.ndrange(pad[0], pad[1], pad[2]):
         p = ti.Vector([i, j, k])
         c = ti.Vector([0, 0, 0])
@@ -166,7 +162,11 @@ def _pack_kernel(src: _ND4, planar: ti.template(), dst: ti.types.ndarray(ndim=1)
             if p[a] == 0 or p[a] == n[a] + 1:
                 sign[a] = -1.0
         v = ti.Vector([src[c[0], c[1], c[2], 0], src[c[0], c[1], c[2], 1], src[c[0], c[1], c[2], 2], 0.0])
+        if ti.static(planar):
+            v[2] = 0.0
         dst[(i * pad[1] + j) * pad[2] + k] = v * sign
+        ti.atomic_max(vmax2, v.norm_sqr())
+    return ti.sqrt(vmax2)
 
 
 @ti.func
@@ -206,14 +206,6 @@ def _sample_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, lo: _V3, inv_h: _V3,
             out[p, a] = v[a]
 
 
-@ti.kernel
-def _max_speed_kernel(vel: ti.types.ndarray(ndim=1)) -> float:
-    m = 0.0
-    for c in range(vel.shape[0]):
-        ti.atomic_max(m, vel[c].norm_sqr())
-    return ti.sqrt(m)
-
-
 # ------------------------------------------------------------------------------------------ tracing
 @ti.func
 def _direction(vel: ti.template(), x, lo, inv_h, pad, planar: ti.template()):
@@ -251,72 +243,130 @@ def _goal_dist2(x, goal, planar: ti.template()):
     return d.norm_sqr()
 
 
+_IDLE = -1  # a lane holding no seed
+
+
+@ti.func
+def _row(mat, q: ti.template()):
+    return ti.Vector([mat[q, 0], mat[q, 1], mat[q, 2]])
+
+
 @ti.kernel
 def _trace_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, solid: ti.types.ndarray(ndim=1), n: _I3, lo: _V3,
-                  h: _V3, seeds: ti.types.ndarray(ndim=2), m: ti.i32, goal: _V3, goal_r2: float,
-                  step: float, max_length: float, v_floor: float, planar: ti.template(),
-                  points: ti.types.ndarray(ndim=3), count: ti.types.ndarray(ndim=1),
+                  h: _V3, seeds: ti.types.ndarray(ndim=2), m: ti.i32, chunk: ti.i32, goal: _V3,
+                  goal_r2: float, step: float, max_length: float, v_floor: float, planar: ti.template(),
+                  lanes: ti.template(), points: ti.types.ndarray(ndim=3), count: ti.types.ndarray(ndim=1),
                   length: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
                   steps: ti.types.ndarray(ndim=1)):
+    """Each thread takes ``chunk`` consecutive seeds and integrates ``lanes`` of them in lockstep,
+    stage by stage; a lane whose seed stops takes the chunk's next seed. One RK4 step is a chain of
+    four dependent samples, so one seed per thread leaves a CPU core waiting on latency; independent
+    lanes fill it. On a GPU lanes = chunk = 1: one thread per seed."""
     hi = lo + h * n
     inv_h = 1.0 / h
     cap = points.shape[1]
-    for s in range(m):  # one thread per seed
-        x = ti.Vector([seeds[s, 0], seeds[s, 1], seeds[s, 2]])
-        if ti.static(planar):
-            x[2] = lo[2] + 0.5 * h[2]
-        st, k, nstep, arc = RUNNING, 0, 0, 0.0
-        if not _inside(x, lo, hi, planar):
-            st = LEFT_DOMAIN
-        elif _in_solid(solid, x, lo, inv_h, n, planar):
-            st = HIT_SOLID
-        else:
-            for a in ti.static(range(3)):
-                points[s, 0, a] = x[a]
-            k = 1
-            if _goal_dist2(x, goal, planar) <= goal_r2:
-                st = REACHED
-        while st == RUNNING:
-            k1, speed = _direction(vel, x, lo, inv_h, pad, planar)
-            if speed <= v_floor:
-                st = STALLED
+    for c in range((m + chunk - 1) // chunk):
+        end = ti.min(m, (c + 1) * chunk)
+        cursor = c * chunk
+        x = ti.Matrix.zero(float, lanes, 3)
+        sid = ti.Vector([0] * lanes)
+        st = ti.Vector([_IDLE] * lanes)
+        k = ti.Vector([0] * lanes)
+        nstep = ti.Vector([0] * lanes)
+        arc = ti.Vector([0.0] * lanes)
+        while True:
+            for q in ti.static(range(lanes)):
+                while st[q] != RUNNING and cursor < end:  # free lane: retire its seed, start the next
+                    if st[q] != _IDLE:
+                        _retire(sid[q], k[q], arc[q], st[q], nstep[q], count, length, status, steps)
+                    s = cursor
+                    cursor += 1
+                    p = ti.Vector([seeds[s, 0], seeds[s, 1], seeds[s, 2]])
+                    if ti.static(planar):
+                        p[2] = lo[2] + 0.5 * h[2]
+                    sid[q], st[q], k[q], nstep[q], arc[q] = s, RUNNING, 0, 0, 0.0
+                    if not _inside(p, lo, hi, planar):
+                        st[q] = LEFT_DOMAIN
+                    elif _in_solid(solid, p, lo, inv_h, n, planar):
+                        st[q] = HIT_SOLID
+                    else:
+                        for a in ti.static(range(3)):
+                            points[s, 0, a] = p[a]
+                            x[q, a] = p[a]
+                        k[q] = 1
+                        if _goal_dist2(p, goal, planar) <= goal_r2:
+                            st[q] = REACHED
+            if not (st == RUNNING).any():
                 break
-            k2, _s2 = _direction(vel, x + 0.5 * step * k1, lo, inv_h, pad, planar)
-            k3, _s3 = _direction(vel, x + 0.5 * step * k2, lo, inv_h, pad, planar)
-            k4, _s4 = _direction(vel, x + step * k3, lo, inv_h, pad, planar)
-            dx = (step / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            nstep += 1
-            xn = x + dx
-            dl = dx.norm()
-            if dl < _NO_PROGRESS * step:
-                st = STALLED
-            elif not _inside(xn, lo, hi, planar):
-                st = LEFT_DOMAIN
-            elif _in_solid(solid, xn, lo, inv_h, n, planar):
-                st = HIT_SOLID
-            else:
-                x = xn
+            # Stages for all lanes (idle lanes compute and discard): independent chains interleave.
+            k1 = ti.Matrix.zero(float, lanes, 3)
+            k2 = ti.Matrix.zero(float, lanes, 3)
+            k3 = ti.Matrix.zero(float, lanes, 3)
+            k4 = ti.Matrix.zero(float, lanes, 3)
+            speed = ti.Vector([0.0] * lanes)
+            for q in ti.static(range(lanes)):
+                d, sp = _direction(vel, _row(x, q), lo, inv_h, pad, planar)
+                speed[q] = sp
                 for a in ti.static(range(3)):
-                    points[s, k, a] = x[a]
-                k += 1
-                arc += dl
-                if _goal_dist2(x, goal, planar) <= goal_r2:
-                    st = REACHED
-                elif arc > max_length or k >= cap:
-                    st = TOO_LONG
-        count[s] = k
-        length[s] = arc
-        status[s] = ti.cast(st, ti.i8)
-        steps[s] = nstep
+                    k1[q, a] = d[a]
+            for q in ti.static(range(lanes)):
+                d, _sp = _direction(vel, _row(x, q) + 0.5 * step * _row(k1, q), lo, inv_h, pad, planar)
+                for a in ti.static(range(3)):
+                    k2[q, a] = d[a]
+            for q in ti.static(range(lanes)):
+                d, _sp = _direction(vel, _row(x, q) + 0.5 * step * _row(k2, q), lo, inv_h, pad, planar)
+                for a in ti.static(range(3)):
+                    k3[q, a] = d[a]
+            for q in ti.static(range(lanes)):
+                d, _sp = _direction(vel, _row(x, q) + step * _row(k3, q), lo, inv_h, pad, planar)
+                for a in ti.static(range(3)):
+                    k4[q, a] = d[a]
+            for q in ti.static(range(lanes)):
+                if st[q] == RUNNING:
+                    if speed[q] <= v_floor:
+                        st[q] = STALLED
+                    else:
+                        dx = (step / 6.0) * (_row(k1, q) + 2.0 * _row(k2, q) + 2.0 * _row(k3, q) + _row(k4, q))
+                        nstep[q] += 1
+                        xn = _row(x, q) + dx
+                        dl = dx.norm()
+                        if dl < _NO_PROGRESS * step:
+                            st[q] = STALLED
+                        elif not _inside(xn, lo, hi, planar):
+                            st[q] = LEFT_DOMAIN
+                        elif _in_solid(solid, xn, lo, inv_h, n, planar):
+                            st[q] = HIT_SOLID
+                        else:
+                            for a in ti.static(range(3)):
+                                x[q, a] = xn[a]
+                                points[sid[q], k[q], a] = xn[a]
+                            k[q] += 1
+                            arc[q] += dl
+                            if _goal_dist2(xn, goal, planar) <= goal_r2:
+                                st[q] = REACHED
+                            elif arc[q] > max_length or k[q] >= cap:
+                                st[q] = TOO_LONG
+        for q in ti.static(range(lanes)):
+            if st[q] != _IDLE:
+                _retire(sid[q], k[q], arc[q], st[q], nstep[q], count, length, status, steps)
+
+
+@ti.func
+def _retire(s, k, arc, st, nstep, count: ti.template(), length: ti.template(), status: ti.template(),
+            steps: ti.template()):
+    count[s] = k
+    length[s] = arc
+    status[s] = ti.cast(st, ti.i8)
+    steps[s] = nstep
 
 
 @ti.kernel
 def _gather_kernel(points: ti.types.ndarray(ndim=3), count: ti.types.ndarray(ndim=1),
                    out: ti.types.ndarray(ndim=3)):
     for s, j in ti.ndrange(out.shape[0], out.shape[1]):
-        if j < count[s]:
-            for a in ti.static(range(3)):
-                out[s, j, a] = points[s, j, a]
+        used = j < count[s]
+        for a in ti.static(range(3)):
+            out[s, j, a] = points[s, j, a] if used else ti.math.nan
 
 
 @dataclass(frozen=True)
@@ -360,6 +410,8 @@ class StreamlineTracer:
         self._lo = ti.Vector(grid.origin)
         self._h = ti.Vector(grid.spacing)
         self._capacity = 0
+        cpu = runtime.ensure().arch in ("x64", "arm64")
+        self._lanes, self._chunk = (_LANES_CPU, _CHUNK_CPU) if cpu else (1, 1)
 
     def _reserve(self, m: int) -> None:
         if m <= self._capacity:
@@ -374,8 +426,9 @@ class StreamlineTracer:
         self._steps = ti.ndarray(ti.i32, cap)
         self._capacity = cap
 
-    def _load_velocity(self, velocity: np.ndarray) -> None:
-        _pack_kernel(_check("velocity", velocity, (*self.grid.shape, 3), runtime.np_real()), self.grid.planar,
+    def _load_velocity(self, velocity: np.ndarray) -> float:
+        """Upload (nx, ny, nz, 3) velocity; returns its max |v|."""
+        return _pack_kernel(_check("velocity", velocity, (*self.grid.shape, 3), runtime.np_real()), self.grid.planar,
                      self._vel)
 
     def sample(self, velocity: np.ndarray, points) -> np.ndarray:
@@ -415,20 +468,20 @@ class StreamlineTracer:
                              "expected step > 0, max_length > 0, goal_radius >= 0")
         goal = _check("goal", np.asarray(goal, dtype=float).reshape(-1), (3,))
         solid = _check("solid", solid, grid.shape)
-        self._load_velocity(velocity)
+        v_floor = stall_relative * self._load_velocity(velocity)
         self._solid.from_numpy(np.ascontiguousarray(solid, dtype=np.uint8).reshape(-1))
         m = len(seeds)
         self._reserve(max(m, 1))
         buf = np.zeros((self._capacity, 3), real)
         buf[:m] = seeds
         self._seeds.from_numpy(buf)
-        v_floor = stall_relative * _max_speed_kernel(self._vel)
-        _trace_kernel(self._vel, self._pad, self._solid, self._n, self._lo, self._h, self._seeds, m, ti.Vector(goal),
+        _trace_kernel(self._vel, self._pad, self._solid, self._n, self._lo, self._h, self._seeds, m,
+                      self._chunk, ti.Vector(goal),
                       float(goal_radius) ** 2, float(step), float(max_length), v_floor, grid.planar,
-                      self._points, self._count, self._length, self._status, self._steps)
+                      self._lanes, self._points, self._count, self._length, self._status, self._steps)
         count = self._count.to_numpy()[:m].astype(np.int32)
         width = int(count.max()) if m else 0
-        points = np.full((m, width, 3), np.nan, np.float32)
+        points = np.empty((m, width, 3), np.float32)
         if m and width:
             _gather_kernel(self._points, self._count, points)
         return Streamlines(points, count, self._length.to_numpy()[:m].astype(np.float32),

@@ -13,7 +13,8 @@ import numpy as np
 
 from ..scenario import Scenario
 from .result import PlanResult, assemble
-from .single import AgentState, Context, PlannerOptions, choose, family, goals_known_to_others, mark
+from .single import (AgentState, Context, PlannerOptions, choose, family, forbidden_for, goals_known_to_others,
+                     mark, record_prediction)
 
 
 def _shared_family(ctx, agent, state, risk=None):
@@ -28,9 +29,11 @@ def _shared_family(ctx, agent, state, risk=None):
     return shared, own
 
 
-def _others_risk(ctx, first_slab: int, gain: float) -> np.ndarray:
-    """Risk (nx, ny, nz) in [0, 1] from the others' prediction sets (count minus the scratch)."""
-    others = ctx.occupancy.count_numpy()[first_slab:] - ctx.occupancy.scratch_numpy()[first_slab:]
+def _others_risk(ctx, first_slab: int, last_slab: int, gain: float) -> np.ndarray:
+    """Risk (nx, ny, nz) in [0, 1]: the fraction of slabs [first, last) in which the count grid
+    (the others' prediction sets: the caller has taken the agent's own out) holds a cell, x gain."""
+    sl = slice(first_slab, max(last_slab, first_slab + 1))
+    others = ctx.occupancy.count_numpy()[sl]
     frac = (others > 0).mean(axis=0)
     return np.clip(gain * frac, 0.0, 1.0).astype(np.float32)
 
@@ -56,28 +59,45 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         active = [a for a in agents if not (states[a.id].arrived and scenario.after_arrival == "remove")]
         for s in states.values():
             s.time = t_u
-        # rounds of families; round r > 0 steers each agent's field by the others' round r-1 sets
+        commit_end_slab = ctx.slabs.index(t_end - 1e-9) + 1
+        # the near future whose prediction sets steer the fields: commit window and the next one
+        look = options.risk_lookahead or max(2 * (interval or horizon), 0.25 * horizon)
+        risk_end_slab = min(ctx.slabs.index(t_u + look - 1e-9) + 1, ctx.slabs.count)
+        # Families in rounds, in the shared agent order (Gauss-Seidel): round 0 from the map alone;
+        # in later rounds each agent's field is steered by the others' current prediction sets
+        # (count minus its own), and its new set replaces its old one in the count at once.
+        # Everything is a function of shared information, so every agent can repeat it.
         shared, own = {}, {}
-        for r in range(max(1, options.rounds)):
-            risks = {}
-            if r > 0:
-                with ctx.timer.phase("prediction_sets"):
-                    for a in active:
-                        ctx.occupancy.clear_scratch()
-                        mark(ctx, a, states[a.id], shared[a.id])
-                        risks[a.id] = _others_risk(ctx, ctx.slabs.index(t_u), options.risk_gain)
-                    ctx.occupancy.clear_scratch()
+        for a in active:
+            say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round 1: field {a.id}")
+            shared[a.id], own[a.id] = _shared_family(ctx, a, states[a.id])
+        with ctx.timer.phase("aggregation"):
+            ctx.occupancy.reset()
             for a in active:
+                mark(ctx, a, states[a.id], shared[a.id])
+                ctx.occupancy.add_scratch(+1)
+            ctx.occupancy.clear_scratch()
+        for r in range(1, max(1, options.rounds)):
+            for a in active:
+                if states[a.id].arrived:
+                    continue
                 say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round {r + 1}: field {a.id}")
-                shared[a.id], own[a.id] = _shared_family(ctx, a, states[a.id], risks.get(a.id))
-            with ctx.timer.phase("aggregation"):
-                ctx.occupancy.reset()
-                for a in active:
+                with ctx.timer.phase("aggregation"):
+                    mark(ctx, a, states[a.id], shared[a.id])
+                    ctx.occupancy.add_scratch(-1)
                     ctx.occupancy.clear_scratch()
+                    risk = _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
+                new_shared, new_own = _shared_family(ctx, a, states[a.id], risk)
+                if new_own.size:
+                    shared[a.id], own[a.id] = new_shared, new_own
+                with ctx.timer.phase("aggregation"):
                     mark(ctx, a, states[a.id], shared[a.id])
                     ctx.occupancy.add_scratch(+1)
-                ctx.occupancy.clear_scratch()
-        commit_end_slab = ctx.slabs.index(t_end - 1e-9) + 1
+                    ctx.occupancy.clear_scratch()
+        for a in active:
+            mark(ctx, a, states[a.id], shared[a.id])
+            record_prediction(ctx, a)
+        ctx.occupancy.clear_scratch()
         choices = {}
         for a in active:
             st = states[a.id]
@@ -88,9 +108,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 ctx.occupancy.clear_scratch()
                 mark(ctx, a, st, shared[a.id])
                 fam = own[a.id]
-                forbidden = (ctx.occupancy.forbidden(fam.vertices.astype(np.float32),
-                                                     np.full(fam.size, fam.vertices.shape[1], np.int32), True)
-                             if fam.size else np.zeros((0, ctx.slabs.count, 2), bool))
+                forbidden = forbidden_for(ctx, fam)
                 ctx.occupancy.clear_scratch()
             if interval:
                 forbidden[:, commit_end_slab:] = False

@@ -77,7 +77,7 @@ def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float
                               power=options.risk_power)
     dirichlet = dirichlet_mask(grid, start, goal, r)
     result = poisson.solver_for(grid).solve(kappa, dirichlet, method=options.solver, tol=options.tol)
-    velocity = streamlines.darcy_velocity(grid, result.u, kappa)
+    velocity = streamlines.darcy_velocity(grid, kappa, result.u)
     step = 0.5 * min(grid.spacing[: grid.ndim])
     max_points = int(np.ceil(max_length / step)) + 8
     start_pt = np.asarray(start, float)
@@ -85,7 +85,7 @@ def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float
     if grid.planar:
         start_pt = np.array([start_pt[0], start_pt[1], grid.z_plane])
         goal_pt = np.array([goal_pt[0], goal_pt[1], grid.z_plane])
-    seeds = streamlines.seed_points(grid, velocity, start_pt, r, options.seeds)
     tracer = streamlines.tracer_for(grid, max_points)
+    seeds = streamlines.seed_points(start_pt, r, options.seeds, grid.planar, velocity_sampler=tracer.sampler(velocity))
     lines = tracer.trace(velocity, solid, seeds, goal_pt, r, step, max_length)
     return Field(result.u, kappa, dirichlet, velocity, result, lines, r)

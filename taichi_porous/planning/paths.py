@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 from ..grid import Grid
 
@@ -118,59 +119,107 @@ def slope(v: np.ndarray) -> np.ndarray:
     return np.abs(d[..., 2]) / np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
 
 
-def smooth(v: np.ndarray, curvature_max: float, slope_max: float | None, *, heading=None,
-           iterations: int = 600, rate: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """Locally smooth (C, P, 3) paths until curvature <= 0.9 curvature_max (slope <= 0.9 slope_max).
+def _gaussian(v: np.ndarray, sigma_vertices: float, heading) -> np.ndarray:
+    """Gaussian-filter (C, P, 3) paths along the vertex axis with the endpoints held.
 
-    Endpoints stay fixed. Only vertices near a violation move (Laplacian step weighted by the
-    excess), so feasible stretches are not straightened. ``heading`` (3,) fixes the initial
-    direction: the first segment is bent onto it (blended over one turn radius) and then held.
-    Returns (paths, ok (C,) bool); paths are re-resampled to uniform arc length every few steps.
+    The ends are padded by point reflection (odd), which a symmetric filter maps back onto the
+    endpoint exactly; with ``heading`` the start is padded by a straight run along it instead, so
+    the result leaves the start on that heading, and a linear blend puts the start back exactly.
     """
-    v = v.copy()
-    p = v.shape[1]
-    target = 0.9 * curvature_max
-    head = 1
+    n = int(np.ceil(4 * sigma_vertices)) + 1
+    c, p, _ = v.shape
+    n_end = min(n, p - 1)
+    pad = np.pad(v, ((0, 0), (n_end, n_end), (0, 0)), mode="reflect", reflect_type="odd")
+    if heading is not None:
+        ds = np.linalg.norm(v[:, 1] - v[:, 0], axis=-1)[:, None, None]
+        back = np.arange(n_end, 0, -1)[None, :, None]
+        pad[:, :n_end] = v[:, :1] - heading[None, None, :] * back * ds
+        # straight along the heading for 2 sigma (so the filter sees a straight line around the
+        # start), then blended onto the path over 3 sigma
+        m1 = int(np.ceil(2 * sigma_vertices))
+        m = min(m1 + max(2, int(np.ceil(3 * sigma_vertices))), p - 1)
+        k = np.arange(m + 1)[None, :, None]
+        w = np.clip(1.0 - (k - m1) / max(m - m1, 1), 0.0, 1.0) ** 2
+        bent = v.copy()
+        bent[:, : m + 1] = w * (v[:, :1] + heading[None, None, :] * k * ds) + (1 - w) * v[:, : m + 1]
+        pad[:, n_end:n_end + p] = bent
+    out = gaussian_filter1d(pad, sigma_vertices, axis=1, mode="nearest")[:, n_end:n_end + p]
+    t = np.linspace(0.0, 1.0, p)[None, :, None]
+    return out + (v[:, :1] - out[:, :1]) * (1 - t) + (v[:, -1:] - out[:, -1:]) * t
+
+
+def turn_onto(v: np.ndarray, heading, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Prefix each (C, P, 3) uniform path with a turn from ``heading`` (3,) at the start.
+
+    Replaces the first stretch of each path by a circular arc of ``radius`` leaving the start on
+    the heading and a straight tangent line to a join point about 2.5 radii along the path (a
+    Dubins-style CS curve, in the plane of the heading and the join point). Returns the new paths
+    (C, P, 3), resampled, and a (C,) bool of those for which the construction exists.
+    """
+    c, p, _ = v.shape
+    ds = float(np.mean(np.linalg.norm(np.diff(v, axis=1), axis=-1)))
+    h = np.asarray(heading, float)
+    h = h / max(np.linalg.norm(h), 1e-12)
+    j = int(min(max(2, round(2.5 * radius / max(ds, 1e-12))), p // 2))
+    p0 = v[:, 0]
+    d = v[:, j] - p0
+    qx = d @ h
+    perp = d - qx[:, None] * h
+    qy = np.linalg.norm(perp, axis=-1)
+    e2 = perp / np.maximum(qy, 1e-12)[:, None]
+    a, b = qx, radius - qy
+    rho = np.hypot(a, b)
+    feasible = rho >= radius * (1 + 1e-9)
+    phi = np.arcsin(np.clip(radius / np.maximum(rho, 1e-12), -1, 1)) - np.arctan2(b, a)
+    phi = np.mod(phi, 2 * np.pi)
+    phi = np.where(qy < 1e-9 * radius, 0.0, phi)  # already on the heading: no turn
+    feasible &= phi <= np.pi
+    n_arc = max(2, int(np.ceil(np.pi * radius / ds)))
+    u = np.linspace(0, 1, n_arc)[None, :] * phi[:, None]
+    arc = p0[:, None] + radius * (np.sin(u)[..., None] * h + (1 - np.cos(u))[..., None] * e2[:, None])
+    n_line = max(2, j)
+    w = np.linspace(0, 1, n_line)[None, :, None]
+    line = arc[:, -1:] * (1 - w) + v[:, j:j + 1] * w
+    out = np.concatenate([arc, line[:, 1:], v[:, j + 1:]], axis=1)
+    out = resample(out, p)
+    return np.where(feasible[:, None, None], out, v), feasible
+
+
+def smooth(v: np.ndarray, curvature_max: float, slope_max: float | None, *, heading=None,
+           sigmas=(0.1, 0.2, 0.35, 0.6, 1.0, 1.6, 2.5, 4.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth (C, P, 3) paths to curvature <= curvature_max (and slope <= slope_max) with the
+    endpoints held; per path the least smoothing that works, from Gaussian widths ``sigmas`` x the
+    minimum turn radius. ``heading`` (3,) fixes the initial direction (an update mid-flight): the
+    turn from it onto the first segment counts like any other. Returns (paths, ok (C,) bool); a
+    Gaussian of width sigma caps the curvature of a corner of angle theta near 0.4 theta / sigma.
+    With a heading the path is first bent onto it over three filter widths, so that the turn it
+    needs happens after the start, not across it.
+    """
+    c, p, _ = v.shape
+    radius = 1.0 / curvature_max
+    ds = float(np.mean(np.linalg.norm(np.diff(v, axis=1), axis=-1)))
+    h = None
     if heading is not None:
         h = np.asarray(heading, float)
         h = h / max(np.linalg.norm(h), 1e-12)
-        step = np.linalg.norm(v[:, 1] - v[:, 0], axis=-1)
-        m = max(2, int(np.ceil(1.0 / (curvature_max * max(step.mean(), 1e-12)))))
-        k = np.arange(p)[None, :, None]
-        blend = np.clip(1 - k / m, 0, 1) ** 2
-        straight = v[:, :1] + h * (k * step[:, None, None])
-        v = v + blend * (straight - v)
-        head = 2
-
-    def pin(x):
-        if heading is not None:
-            x[:, 1] = x[:, 0] + h * np.linalg.norm(x[:, 1] - x[:, 0], axis=-1)[:, None]
-        return x
-
-    def excess(x):
-        e = np.clip(turn_curvature(x) / target - 1.0, 0, None)
+    best = v.copy()
+    ok = np.zeros(c, bool)
+    for sigma in sigmas:
+        if sigma * radius > 0.5 * ds * p and ok.any():
+            break  # wider than half the path: nothing left to gain
+        out = _gaussian(v, max(sigma * radius / max(ds, 1e-12), 0.5), h)
+        for _ in range(2):
+            out = resample(out, p)
+        chk = out if h is None else np.concatenate([out[:, :1] - h * ds, out], axis=1)
+        good = turn_curvature(chk).max(axis=1) <= 0.99 * curvature_max
         if slope_max is not None:
-            es = np.clip(slope(x) / (0.9 * slope_max) - 1.0, 0, None)
-            e[:, 1:] = np.maximum(e[:, 1:], es)
-            e[:, :-1] = np.maximum(e[:, :-1], es)
-        return e
-
-    for it in range(iterations):
-        e = excess(v)
-        bad = e.max(axis=1) > 0
-        if not bad.any():
+            good &= slope(out).max(axis=1) <= 0.99 * slope_max
+        new = good & ~ok
+        best[new] = out[new]
+        ok |= good
+        if ok.all():
             break
-        w = np.minimum(1.0, 4 * e)
-        # spread the weight to neighbours so a kink is smoothed over a stretch, not a point
-        w = np.maximum(w, 0.7 * np.maximum(np.roll(w, 1, axis=1), np.roll(w, -1, axis=1)))
-        w[:, :head] = 0
-        w[:, -1] = 0
-        mid = 0.5 * (np.concatenate([v[:, :1], v[:, :-1]], 1) + np.concatenate([v[:, 1:], v[:, -1:]], 1))
-        v = np.where(bad[:, None, None], v + rate * w[..., None] * (mid - v), v)
-        if it % 10 == 9:
-            v = pin(resample(v, p))
-    e = excess(v)
-    return v, e.max(axis=1) <= 0.1  # at most 0.99 of the limit (target 0.9 plus resampling slack)
+    return best, ok
 
 
 def dedupe(v: np.ndarray, length: np.ndarray, tol: float) -> np.ndarray:
@@ -212,11 +261,19 @@ def build_family(grid: Grid, solid: np.ndarray, points: np.ndarray, reached: np.
     full = np.concatenate([np.repeat(start, c, 0), lines, np.full((c, 1, 3), np.nan)], axis=1)
     last = np.isfinite(full[..., 0]).sum(axis=1)
     full[np.arange(c), last] = goal[0, 0]
-    rough = arc_lengths(full)
-    total = np.nanmax(rough, axis=1)
-    count = int(np.ceil(np.max(total) / arc_step)) + 1
+    rough = np.nanmax(arc_lengths(full), axis=1)
+    # drop what the family bound will drop anyway before the costly steps (smoothing only shortens,
+    # by a few percent at most), then near-duplicates
+    short = rough <= (1.0 + slack) * rough.min() * 1.05 + arc_step
+    full, rough = full[short], rough[short]
+    count = int(np.ceil(np.max(rough) / arc_step)) + 1
     v = resample(full, max(count, 3))
+    v = v[dedupe(v, rough, 0.25 * min(grid.spacing[: grid.ndim]))]
+    turnable = np.ones(v.shape[0], bool)
+    if heading is not None:
+        v, turnable = turn_onto(v, heading, 1.05 / curvature_max)
     v, ok = smooth(v, curvature_max, slope_max, heading=heading)
+    ok &= turnable
     length = np.nanmax(arc_lengths(v), axis=1)
     ok &= ~in_solid(grid, solid, v) & (length <= max_length)
     v, length = v[ok], length[ok]

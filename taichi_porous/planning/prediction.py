@@ -30,8 +30,14 @@ class Slabs:
         return float(self.edges[1] - self.edges[0])
 
     @staticmethod
-    def cover(horizon: float, time_step: float, target_count: int = 64) -> "Slabs":
+    def cover(horizon: float, time_step: float, target_count: int = 64, align: float | None = None) -> "Slabs":
+        """About ``target_count`` slabs of a whole number of time steps; with ``align`` (s, e.g. the
+        update interval) the slab duration divides it, so updates fall on slab edges."""
         steps = max(1, int(np.ceil(horizon / target_count / time_step - 1e-9)))
+        if align:
+            per = max(1, int(round(align / time_step)))
+            divisors = [d for d in range(1, per + 1) if per % d == 0]
+            steps = min(divisors, key=lambda d: (abs(d - steps), -d))
         dt = steps * time_step
         k = int(np.ceil(horizon / dt - 1e-9))
         return Slabs(np.arange(k + 1) * dt)

@@ -12,6 +12,16 @@ from ..io.plan import AgentPlan, Plan
 class PlanResult:
     plan: Plan
     phases: dict  # phase name -> wall seconds
+    inspection: object = None  # viz.recording.Inspection when the planner was asked to collect it
+
+
+def inspection_of(ctx):
+    if not ctx.inspect:
+        return None
+    from ..viz.recording import AgentInspection, Inspection
+
+    agents = tuple(AgentInspection(a.id, **ctx.inspection[a.id]) for a in ctx.scenario.agents if a.id in ctx.inspection)
+    return Inspection(ctx.grid, ctx.solid, ctx.slabs.edges, agents)
 
 
 def time_base(horizon: float, step: float) -> np.ndarray:
@@ -49,4 +59,4 @@ def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> Pl
     }
     status = "infeasible" if failures else "solved"
     plan = Plan(scn.name, method, status, t, tuple(agents), tuple(failures), metrics, {})
-    return PlanResult(plan, dict(ctx.timer.seconds))
+    return PlanResult(plan, dict(ctx.timer.seconds), inspection_of(ctx))

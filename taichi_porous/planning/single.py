@@ -22,12 +22,14 @@ from .prediction import Slabs, mark_radius, windows
 @dataclass(frozen=True)
 class PlannerOptions:
     field: FieldOptions = FieldOptions()
-    family_slack: float = 0.25  # family = candidates no longer than (1 + slack) x the shortest
+    family_slack: float = 0.1  # family = candidates no longer than (1 + slack) x the shortest
     max_candidates: int = 24
     slab_count: int = 64  # target number of time slabs over the horizon
     update_interval: float | None = None  # s; None: one prediction-set computation at t = 0
-    rounds: int = 2  # family rounds: round r steers by the others' prediction sets of round r - 1
+    rounds: int = 3  # family rounds: from round 2 on, each field is steered by the others' current sets
     risk_gain: float = 3.0
+    risk_lookahead: float | None = None  # s of others' prediction sets that steer a field (default: 2 updates or a quarter of the horizon)
+    inspect: bool = False  # collect fields, streamlines and prediction sets for the viewer
 
 
 @dataclass
@@ -80,24 +82,32 @@ class Context:
     radius: float  # prediction-set dilation (m)
     occupancy: occ.Occupancy
     timer: Timer = field(default_factory=Timer)
+    inspect: bool = False  # collect fields, streamlines and prediction sets for viewing
+    inspection: dict = field(default_factory=dict)  # agent id -> dict of AgentInspection fields
     solver_iterations: list = field(default_factory=list)
     solver_residuals: list = field(default_factory=list)
 
     @staticmethod
     def build(scenario: Scenario, options: PlannerOptions) -> "Context":
         grid = scenario.grid
+        slabs = Slabs.cover(scenario.horizon, scenario.time_step, options.slab_count, options.update_interval)
+        # vertex spacing: half a cell, and fine enough that the speed lattice of one slab resolves
+        # [v_min, v_max] (at least 4 admissible vertex counts per slab)
         arc_step = 0.5 * min(grid.spacing[: grid.ndim])
+        for a in scenario.agents:
+            if a.v_max > a.v_min:
+                arc_step = min(arc_step, (a.v_max - a.v_min) * slabs.duration / 4.0)
         timer = Timer()
         with timer.phase("rasterize"):
             # pad by half a vertex spacing (points between vertices) plus the chord sagitta
             sag = max(a.v_max * a.omega_max for a in scenario.agents) * scenario.time_step**2 / 4.0
             solid = obstacles.solid_mask(scenario, grid, extra_radius=0.5 * arc_step + sag)
-        slabs = Slabs.cover(scenario.horizon, scenario.time_step, options.slab_count)
         radius = max(mark_radius(scenario.separation, arc_step, a.v_max, a.omega_max, scenario.time_step)
                      for a in scenario.agents)
         with timer.phase("allocate"):
             occupancy = occ.Occupancy(grid, slabs.count)
-        return Context(scenario, options, grid, solid, slabs, arc_step, radius, occupancy, timer)
+        return Context(scenario, options, grid, solid, slabs, arc_step, radius, occupancy, timer,
+                       inspect=options.inspect)
 
     def planar_point(self, p) -> np.ndarray:
         p = np.asarray(p, float).copy()
@@ -125,6 +135,10 @@ def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int 
         return Family.empty()
     with ctx.timer.phase("fields"):
         f = solve_field(ctx.grid, ctx.solid, start, goal, max_length=max_length, risk=risk, options=o.field)
+    if ctx.inspect and agent.id not in ctx.inspection:
+        kz = int(ctx.grid.cell_of(start)[2])
+        ctx.inspection[agent.id] = {"pressure_slice": f.u[:, :, kz].copy(), "slice_z": float(start[2]),
+                                    "streamlines": f.lines.points.copy(), "prediction": None}
     ctx.solver_iterations.append(f.solve.iterations)
     ctx.solver_residuals.append(f.solve.relres)
     with ctx.timer.phase("candidates"):
@@ -171,3 +185,42 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
         return None, f"own prediction set covered by the others' at t={t:.2f}s (slab {int(slab_of_step[min(step, len(slab_of_step) - 1)])})"
     return Choice(fam.vertices[best], float(fam.arc_step[best]), float(fam.length[best]), times,
                   prof.node_index[best], float(prof.arrival_time[best])), None
+
+
+def trajectory_windows(ctx: Context, agent: Agent, choice: Choice) -> np.ndarray:
+    """(1, K, 2) arc windows of an actual trajectory: slab k holds [s(t_k), s(t_k+1)] (tight)."""
+    edges = ctx.slabs.edges
+    t0 = float(choice.node_times[0])
+    s = sp.arc_at(choice.arc_step, choice.node_times, choice.node_index, choice.arrival_time,
+                  np.clip(edges, t0, None))
+    lo, hi = s[:-1], s[1:]
+    empty = edges[1:] <= t0
+    if ctx.scenario.after_arrival == "remove":
+        empty |= edges[:-1] >= choice.arrival_time
+    lo = np.where(empty, 1.0, lo)
+    hi = np.where(empty, 0.0, hi)
+    return np.stack([lo, hi], axis=-1)[None].astype(np.float32)
+
+
+def mark_choice(ctx: Context, agent: Agent, choice: Choice) -> None:
+    """Mark an actual trajectory (as a one-candidate family with tight windows) into the scratch."""
+    p = choice.vertices.shape[0]
+    arc = (choice.arc_step * np.arange(p)[None, :]).astype(np.float32)
+    ctx.occupancy.mark(choice.vertices[None].astype(np.float32), np.array([p], np.int32), arc,
+                       trajectory_windows(ctx, agent, choice), ctx.radius)
+
+
+def forbidden_for(ctx: Context, fam: Family) -> np.ndarray:
+    """(C, K, P) bool: vertex cells marked by others (count minus the scratch) per slab."""
+    if fam.size == 0:
+        return np.zeros((0, ctx.slabs.count, 2), bool)
+    return ctx.occupancy.forbidden(fam.vertices.astype(np.float32),
+                                   np.full(fam.size, fam.vertices.shape[1], np.int32), True)
+
+
+def record_prediction(ctx: Context, agent: Agent) -> None:
+    """Keep the scratch (the agent's just-marked prediction set) as sparse [slab, i, j, k] rows."""
+    if ctx.inspect and ctx.inspection.get(agent.id, {}).get("prediction") is None:
+        ctx.inspection.setdefault(agent.id, {"pressure_slice": None, "slice_z": float(agent.start[2]),
+                                             "streamlines": None})
+        ctx.inspection[agent.id]["prediction"] = np.argwhere(ctx.occupancy.scratch_numpy()).astype(np.int32)

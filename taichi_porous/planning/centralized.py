@@ -1,0 +1,120 @@
+"""Centralized planning (paper Algorithm 1): all trajectories known.
+
+Guarantee: sweeps over the agents; an agent whose trajectory conflicts with the others' current
+(dilated) trajectories re-plans against them, first on its static family, then on a family whose
+field is steered by the multiphase level-set density of the others' paths (paper eq. 10). When a
+sweep ends with every agent re-planned or conflict-free, every pair is separated: of two agents, the
+one that moved (or was checked) last did so against the other's current trajectory.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..kernels.levelset import LevelSetDensity
+from ..scenario import Scenario
+from .paths import Family
+from .result import PlanResult, assemble
+from .single import (AgentState, Context, PlannerOptions, choose, family, forbidden_for, mark_choice,
+                     record_prediction, trajectory_windows)
+
+
+def conflicted(ctx: Context, agent, choice) -> bool:
+    """Whether ``choice`` passes through a cell the others occupy (count minus scratch) in a slab."""
+    one = Family(choice.vertices[None], np.array([choice.arc_step]), np.array([choice.length]), np.zeros(1, int))
+    forb = forbidden_for(ctx, one)[0]  # (K, P)
+    win = trajectory_windows(ctx, agent, choice)[0]
+    p = choice.vertices.shape[0]
+    idx = np.arange(p)[None, :]
+    lo = np.floor(win[:, 0:1] / max(choice.arc_step, 1e-12)) - 1
+    hi = np.ceil(win[:, 1:2] / max(choice.arc_step, 1e-12)) + 1
+    inside = (idx >= lo) & (idx <= hi) & (win[:, 0:1] <= win[:, 1:2])
+    return bool((forb & inside).any())
+
+
+def _density_risk(ctx: Context, levelset, others: list, gain: float) -> np.ndarray:
+    """Risk (nx, ny, nz) in [0, 1] from the level-set density of the others' paths as phases."""
+    p = max(c.vertices.shape[0] for c in others)
+    lines = np.full((len(others), p, 3), np.nan, np.float32)
+    for k, c in enumerate(others):
+        lines[k, : c.vertices.shape[0]] = c.vertices
+    sep = ctx.scenario.separation
+    rho = levelset.density(lines, sep, 0.5 * sep, np.ones(len(others), np.float32), 0.0)
+    return np.clip(gain * rho, 0.0, 1.0).astype(np.float32)
+
+
+def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None,
+         max_sweeps: int = 8) -> PlanResult:
+    ctx = Context.build(scenario, options)
+    say = progress or (lambda msg: None)
+    agents = scenario.agents
+    states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in agents}
+    static = {}
+    choices = {}
+    failures = []
+    none_forbidden = lambda fam: np.zeros((fam.size, ctx.slabs.count, fam.vertices.shape[1]), bool)  # noqa: E731
+    for a in agents:
+        say(f"centralized: initial {a.id}")
+        static[a.id] = family(ctx, a, states[a.id], a.goal)
+        c, reason = choose(ctx, a, states[a.id], static[a.id], none_forbidden(static[a.id]))
+        if c is None:
+            failures.append({"agent": a.id, "time": 0.0, "reason": reason})
+        choices[a.id] = c
+    if failures:
+        return assemble(ctx, "centralized", {a.id: [] for a in agents}, states, failures)
+    ctx.occupancy.reset()
+    for a in agents:
+        ctx.occupancy.clear_scratch()
+        mark_choice(ctx, a, choices[a.id])
+        ctx.occupancy.add_scratch(+1)
+    ctx.occupancy.clear_scratch()
+    levelset = None
+    history = []
+    for sweep in range(max_sweeps):
+        conflicts = 0
+        stuck = None
+        for a in agents:
+            say(f"centralized sweep {sweep + 1}: {a.id}")
+            st = states[a.id]
+            ctx.occupancy.clear_scratch()
+            mark_choice(ctx, a, choices[a.id])  # scratch = own trajectory: forbidden = the others
+            with ctx.timer.phase("conflicts"):
+                bad = conflicted(ctx, a, choices[a.id])
+            if not bad:
+                ctx.occupancy.clear_scratch()
+                continue
+            conflicts += 1
+            new, reason = choose(ctx, a, st, static[a.id], forbidden_for(ctx, static[a.id]))
+            if new is None:
+                if levelset is None:
+                    levelset = LevelSetDensity(ctx.grid, len(agents), max(c.vertices.shape[0] for c in choices.values()))
+                with ctx.timer.phase("levelset"):
+                    risk = _density_risk(ctx, levelset, [choices[b.id] for b in agents if b.id != a.id],
+                                         options.risk_gain)
+                steered = family(ctx, a, st, a.goal, risk=risk)
+                new, reason = choose(ctx, a, st, steered, forbidden_for(ctx, steered))
+            if new is None:
+                stuck = {"agent": a.id, "time": 0.0, "reason": f"sweep {sweep + 1}: {reason}"}
+                ctx.occupancy.clear_scratch()
+                continue
+            ctx.occupancy.add_scratch(-1)
+            ctx.occupancy.clear_scratch()
+            mark_choice(ctx, a, new)
+            ctx.occupancy.add_scratch(+1)
+            ctx.occupancy.clear_scratch()
+            choices[a.id] = new
+        history.append(conflicts)
+        if conflicts == 0:
+            break
+    if history[-1] != 0:
+        failures.append(stuck or {"agent": "*", "time": 0.0, "reason": f"conflicts remain after {max_sweeps} sweeps"})
+    for a in agents:
+        if ctx.inspect:
+            mark_choice(ctx, a, choices[a.id])
+            record_prediction(ctx, a)
+    ctx.occupancy.clear_scratch()
+    pieces = {a.id: [(0.0, choices[a.id].arrival_time, choices[a.id])] for a in agents}
+    for a in agents:
+        states[a.id].arrived, states[a.id].arrived_at = True, choices[a.id].arrival_time
+    result = assemble(ctx, "centralized", pieces, states, failures)
+    result.plan.metrics["conflicts_per_sweep"] = history
+    return result
