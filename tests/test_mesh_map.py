@@ -13,7 +13,7 @@ from taichi_porous.kernels import rasterize as R
 
 runtime.init()
 
-DATA = Path(__file__).resolve().parents[1] / "taichi_porous" / "data"
+DATA = Path(__file__).resolve().parents[1] / "taichi_porous" / "scenarios" / "data"
 BERLIN = DATA / "berlin-lod2-tile-3850_5816.obj"
 BOSTON = DATA / "Boston_0_256.map"
 

@@ -280,3 +280,22 @@ def test_tracer_validates_inputs():
     with pytest.raises(ValueError, match="step"):
         tracer.trace(vel, np.zeros(grid.shape, bool), [[1, 1, 2]], [2, 1, 2], 0.1, 0.0, 1.0)
     assert sl.tracer_for(grid, 100) is tracer
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_padded_nodes_reproduce_the_sampler_with_scipy(planar):
+    from scipy.interpolate import RegularGridInterpolator
+
+    grid = _grid(planar)
+    rng = np.random.default_rng(5)
+    vel = rng.normal(size=(*grid.shape, 3)).astype(np.float32)
+    if planar:
+        vel[..., 2] = 0.0
+    tracer = sl.tracer_for(grid, 16)
+    axes, values = tracer.padded_velocity(vel)
+    p = rng.uniform(grid.lo, grid.hi, size=(400, 3))  # wall half-cells included
+    if planar:
+        p[:, 2] = grid.z_plane
+    ref = RegularGridInterpolator(axes, values.astype(np.float64))(p[:, : grid.ndim])
+    got = tracer.sample(vel, p)
+    np.testing.assert_allclose(got[:, : grid.ndim], ref[:, : grid.ndim], rtol=1e-4, atol=1e-5)

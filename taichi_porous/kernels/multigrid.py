@@ -7,21 +7,24 @@ serves all levels; ghosts hold zero and their face conductances are zero, so ste
 boundary branches (no-flux walls).
 
 Operator (flux form). ``c_a[cell]`` is the conductance of the face between ``cell`` and its +a
-neighbour, ``kappa_face * area / distance`` scaled by a constant; the wall faces are zero.
-``(A e)_c = sum_faces G (e_c - e_nb)``; ``mask != 0`` marks Dirichlet cells (correction 0).
+neighbour (``kappa_face * area / distance``, times one constant); it is zero at walls and at every
+face of a Dirichlet cell: a free cell's faces to Dirichlet cells are summed into its ``sink``
+instead, so ``(A e)_c = sum_faces G (e_c - e_nb) + sink_c e_c`` and Dirichlet cells (``mask`` != 0)
+are decoupled, their correction 0.
 
 Coarsening. Each axis with more than one cell is halved, rounded up. A coarse face conductance
 is half the sum of the fine conductances it covers (the fine face kappas averaged over the coarse
-face, rediscretised at twice the spacing); a coarse cell is Dirichlet if any child is. Transfers
-are piecewise constant: restriction sums the children's residuals (``R = P^T``), prolongation
-injects. The smoother is red-black Gauss-Seidel/SOR, red-then-black before the coarse correction
-and black-then-red after it, and the coarsest level gets symmetric lexicographic Gauss-Seidel
-sweeps, so the V-cycle is a symmetric operator and can precondition CG.
+face, rediscretised at twice the spacing); a coarse sink is the sum of its children's, so the
+coarse grid conducts into the Dirichlet set exactly what the fine grid does (with a few Dirichlet
+cells the slowest error is almost constant, and this is what damps it); a coarse cell is Dirichlet
+when all its children are. Interpolation is (tri)linear between cell centres, restriction its
+transpose. The smoother is red-black Gauss-Seidel/SOR, red-then-black before the coarse
+correction and black-then-red after it, and the coarsest level gets symmetric lexicographic
+Gauss-Seidel sweeps, so the V-cycle is a symmetric operator and can precondition CG.
 
 Loops. On CPUs a thread walks a row of the last grid axis (contiguous in memory, no index
 division per cell); on GPUs one thread per cell.
 """
-
 from dataclasses import dataclass
 
 import taichi as ti
@@ -141,54 +144,56 @@ class Hierarchy:
     written by the owner (the Poisson solver); ``setup()`` builds the coarse levels, ``vcycle()``
     overwrites ``e`` of level 0 with one V-cycle's approximation of ``A^-1 r``."""
 
-    def __init__(self, grid: Grid, nu: int = 1, omega: float = 1.0, coarse_sweeps: int = 40) -> None:
+    def __init__(self, grid: Grid, nu: int = 2, gamma: int = 2, omega: float = 1.0, coarse_sweeps: int = 40) -> None:
         runtime.ensure()
         self.grid = grid
         self.dim = grid.ndim
         self.real = runtime.real_dtype()
         self.levels = layouts(grid)
         self.nu, self.omega, self.coarse_sweeps = int(nu), float(omega), int(coarse_sweeps)
+        self.gamma = int(gamma)
+
         total = self.levels[-1].offset + self.levels[-1].size
         self.e = ti.field(self.real, total)  # correction
         self.r = ti.field(self.real, total)  # right-hand side (residual being corrected)
         self.c0 = ti.field(self.real, total)
         self.c1 = ti.field(self.real, total)
         self.c2 = ti.field(self.real, total) if self.dim == 3 else None
+        self.sink = ti.field(self.real, total)  # conductance into Dirichlet neighbours
         self.mask = ti.field(ti.i8, total)  # != 0: Dirichlet cell
-        self.t = ti.field(self.real, total)  # scratch: the residual being restricted
 
     # -- stencil -------------------------------------------------------------------------------
 
     @ti.func
-    def flux(self, u: ti.template(), c, g):
-        """(sum_faces G (u_nb - u_c), sum_faces G) at flat index c of level g, for any field u
-        laid out like level g (u's dtype: the sum's dtype)."""
+    def apply(self, u: ti.template(), c, g):
+        """(-(A u)_c, A_cc) at flat index c of level g, for any field u laid out like level g (the
+        first in u's dtype)."""
         uc = u[c]
         gp0, gm0 = self.c0[c], self.c0[c - g[4]]
         gp1, gm1 = self.c1[c], self.c1[c - g[5]]
         s = gp0 * (u[c + g[4]] - uc) + gm0 * (u[c - g[4]] - uc) \
             + gp1 * (u[c + g[5]] - uc) + gm1 * (u[c - g[5]] - uc)
-        d = gp0 + gm0 + gp1 + gm1
+        d = gp0 + gm0 + gp1 + gm1 + self.sink[c]
         if ti.static(self.dim == 3):
             gp2, gm2 = self.c2[c], self.c2[c - g[6]]
             s += gp2 * (u[c + g[6]] - uc) + gm2 * (u[c - g[6]] - uc)
             d += gp2 + gm2
-        return s, d
-
-    # -- smoothing ----------------------------------------------------------------------------
+        return s - self.sink[c] * uc, d
 
     @ti.func
     def diag(self, c, g):
-        """sum_faces G at flat index c of level g."""
-        d = self.c0[c] + self.c0[c - g[4]] + self.c1[c] + self.c1[c - g[5]]
+        """A_cc at flat index c of level g."""
+        d = self.c0[c] + self.c0[c - g[4]] + self.c1[c] + self.c1[c - g[5]] + self.sink[c]
         if ti.static(self.dim == 3):
             d += self.c2[c] + self.c2[c - g[6]]
         return d
 
+    # -- smoothing ----------------------------------------------------------------------------
+
     @ti.func
     def _relax(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), omega):
         if self.mask[c] == 0:
-            s, d = self.flux(self.e, c, g)
+            s, d = self.apply(self.e, c, g)
             self.e[c] += omega * (self.r[c] + s) / d
 
     @ti.func
@@ -232,13 +237,15 @@ class Hierarchy:
     @ti.func
     def _coarsen_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gf):
         lo, cnt = self._children_range(I, gf)
-        m = 0
+        m = 1
+        sk = ti.cast(0, self.real)
         g0 = ti.cast(0, self.real)
         g1 = ti.cast(0, self.real)
         g2 = ti.cast(0, self.real)
         for di, dj, dk in ti.ndrange(cnt[0], cnt[1], cnt[2]):
             f = flat_index(gf, lo[0] + di, lo[1] + dj, lo[2] + dk)
-            m = ti.max(m, ti.cast(self.mask[f], ti.i32))
+            m = ti.min(m, ti.cast(self.mask[f] != 0, ti.i32))
+            sk += self.sink[f]
             # the fine faces on the coarse cell's +a face: children with the last index along a
             if di == cnt[0] - 1 and cnt[0] == 2:
                 g0 += self.c0[f]
@@ -248,6 +255,7 @@ class Hierarchy:
                 if dk == cnt[2] - 1 and cnt[2] == 2:
                     g2 += self.c2[f]
         self.mask[c] = ti.cast(m, ti.i8)
+        self.sink[c] = sk
         # a coarse cell with a single child along a is the last one: its +a face is the wall
         self.c0[c] = 0.5 * g0
         self.c1[c] = 0.5 * g1
@@ -259,80 +267,30 @@ class Hierarchy:
         for_cells(gc, -1, self.dim, self._coarsen_cell, None, None, gf)
 
     @ti.func
-    def _parents(self, i, nf, nc):
-        """Fine index i along an axis of nf fine / nc coarse cells -> (near parent, far parent,
-        weight of the far one): linear interpolation between cell centres, 3/4 and 1/4, folded
-        onto the near parent at a wall (no flux: no gradient to extrapolate)."""
-        near, far, w = i, i, 0.0
-        if nf > 1:
-            near = i // 2
-            far = near + 2 * (i % 2) - 1
-            if 0 <= far < nc:
-                w = 0.25
-            else:
-                far = near
-        return near, far, w
-
-    @ti.func
-    def _weight(self, i, J, nf, nc):
-        """P[i, J] along one axis."""
-        near, far, w = self._parents(i, nf, nc)
-        out = 0.0
-        if near == J:
-            out += 1.0 - w
-        if far == J:
-            out += w
-        return out
-
-    @ti.func
-    def _residual_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), q):
-        v = ti.cast(0, self.real)
-        if self.mask[c] == 0:
-            s, d = self.flux(self.e, c, g)
-            v = self.r[c] + s
-        self.t[c] = v
-
-    @ti.func
     def _restrict_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gf):
-        # r_coarse = P^T t_fine: the fine cells within one fine cell of this cell's children
+        # r_coarse = P^T (r - A e)_fine: the sum of the children's residuals
+        lo, cnt = self._children_range(I, gf)
         acc = ti.cast(0, self.real)
         if self.mask[c] == 0:
-            base = I
-            for a in ti.static(range(3)):
-                if gf[1 + a] > 1:
-                    base[a] = 2 * I[a] - 1
-            for di, dj, dk in ti.static(ti.ndrange(4, 4, 4 if self.dim == 3 else 1)):
-                f = base + ti.Vector([di, dj, dk])
-                w = 1.0
-                for a in ti.static(range(3)):
-                    if f[a] < 0 or f[a] >= gf[1 + a] or (gf[1 + a] == 1 and f[a] != I[a]):
-                        w = 0.0
-                    else:
-                        w *= self._weight(f[a], I[a], gf[1 + a], g[1 + a])
-                if w > 0:
-                    acc += ti.cast(w, self.real) * self.t[flat_index(gf, f[0], f[1], f[2])]
+            for di, dj, dk in ti.ndrange(cnt[0], cnt[1], cnt[2]):
+                f = flat_index(gf, lo[0] + di, lo[1] + dj, lo[2] + dk)
+                if self.mask[f] == 0:
+                    s, d = self.apply(self.e, f, gf)
+                    acc += self.r[f] + s
         self.r[c] = acc
 
     @ti.kernel
     def _restrict(self, gf: GEOM, gc: GEOM):
-        for_cells(gf, -1, self.dim, self._residual_cell, None, None, 0)
         for_cells(gc, -1, self.dim, self._restrict_cell, None, None, gf)
 
     @ti.func
     def _prolong_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gc):
         if self.mask[c] == 0:
-            near0, far0, w0 = self._parents(I[0], g[1], gc[1])
-            near1, far1, w1 = self._parents(I[1], g[2], gc[2])
-            near2, far2, w2 = self._parents(I[2], g[3], gc[3])
-            acc = ti.cast(0, self.real)
-            for di, dj, dk in ti.static(ti.ndrange(2, 2, 2 if self.dim == 3 else 1)):
-                i = near0 if di == 0 else far0
-                j = near1 if dj == 0 else far1
-                k = near2 if dk == 0 else far2
-                w = (1.0 - w0 if di == 0 else w0) * (1.0 - w1 if dj == 0 else w1) \
-                    * (1.0 - w2 if dk == 0 else w2)
-                acc += ti.cast(w, self.real) * self.e[flat_index(gc, i, j, k)]
-            self.e[c] += acc
+            J = ti.Vector([I[0], I[1], I[2]])
+            for a in ti.static(range(3)):
+                if g[1 + a] > 1:
+                    J[a] = I[a] // 2
+            self.e[c] += self.e[flat_index(gc, J[0], J[1], J[2])]
 
     @ti.kernel
     def _prolong(self, gf: GEOM, gc: GEOM):
@@ -350,7 +308,7 @@ class Hierarchy:
                     n = t if t < g[1] * g[2] * g[3] else 2 * g[1] * g[2] * g[3] - 1 - t
                     c = flat_index(g, n // (g[2] * g[3]), (n // g[3]) % g[2], n % g[3])
                     if self.mask[c] == 0:
-                        s, d = self.flux(self.e, c, g)
+                        s, d = self.apply(self.e, c, g)
                         if d > 0:
                             self.e[c] += (self.r[c] + s) / d
 
@@ -363,16 +321,21 @@ class Hierarchy:
 
     def vcycle(self) -> None:
         """e(level 0) <- V(nu, nu) approximation of A^-1 r(level 0)."""
+        self.cycle(0, True)
+
+    def cycle(self, l: int, from_zero: bool) -> None:
         lv = self.levels
-        for l in range(len(lv) - 1):
-            for s in range(self.nu):
-                self.sweep(l, "rb", first=(s == 0))
-            self._restrict(lv[l].geom, lv[l + 1].geom)
-        self._coarse_solve(lv[-1].geom, self.coarse_sweeps)
-        for l in reversed(range(len(lv) - 1)):
-            self._prolong(lv[l].geom, lv[l + 1].geom)
-            for _ in range(self.nu):
-                self.sweep(l, "br")
+        if l == len(lv) - 1:
+            self._coarse_solve(lv[-1].geom, self.coarse_sweeps)
+            return
+        for s in range(self.nu):
+            self.sweep(l, "rb", first=(from_zero and s == 0))
+        self._restrict(lv[l].geom, lv[l + 1].geom)
+        for visit in range(self.gamma if l + 2 < len(lv) else 1):
+            self.cycle(l + 1, visit == 0)
+        self._prolong(lv[l].geom, lv[l + 1].geom)
+        for _ in range(self.nu):
+            self.sweep(l, "br")
 
     def bytes_per_sweep(self, level: int = 0) -> int:
         """Bytes one full red-black sweep must move at least: e read and written, r, the

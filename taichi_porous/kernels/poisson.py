@@ -69,7 +69,8 @@ class PoissonSolver:
         self.real = self.mg.real
         self.geom = self.mg.levels[0].geom
         size = self.mg.levels[0].size
-        self.x, self.p, self.res, self.q = (ti.field(ti.f64, size) for _ in range(4))
+        # iterate, CG direction (and Jacobi's second iterate), residual, A p, right-hand side
+        self.x, self.p, self.res, self.q, self.b = (ti.field(ti.f64, size) for _ in range(5))
         self.u = ti.field(ti.f64, grid.shape)  # solution out, Dirichlet values and x0 in
         self.kappa = ti.field(self.real, grid.shape)
         self._fixed = ti.field(ti.i8, grid.shape)
@@ -84,39 +85,39 @@ class PoissonSolver:
     # -- cell bodies (see multigrid.for_cells) ------------------------------------------------
 
     @ti.func
-    def _load_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), w):
-        k = self.kappa[I]
+    def _load_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), w) -> ti.f64:
+        """Level-0 conductances, sink, mask, b and x of cell I; returns b^2."""
+        free = self._fixed[I] == 0
+        k = ti.cast(self.kappa[I], ti.f64)
         faces = ti.Vector([0.0, 0.0, 0.0], dt=ti.f64)
+        sink = ti.f64(0.0)
+        b = ti.f64(0.0)
         for a in ti.static(range(self.dim)):
-            J = I + ti.Vector.unit(3, a, ti.i32)
-            if J[a] < g[1 + a]:
-                faces[a] = w[a] * harmonic(ti.cast(k, ti.f64), ti.cast(self.kappa[J], ti.f64))
+            for side in ti.static((-1, 1)):
+                J = I + side * ti.Vector.unit(3, a, ti.i32)
+                if 0 <= J[a] < g[1 + a]:
+                    G = w[a] * harmonic(k, ti.cast(self.kappa[J], ti.f64))
+                    if free and self._fixed[J] != 0:
+                        sink += G
+                        b += G * self.u[J]
+                    elif ti.static(side == 1) and free:
+                        faces[a] = G
         self.mg.c0[c] = ti.cast(faces[0], self.real)
         self.mg.c1[c] = ti.cast(faces[1], self.real)
         if ti.static(self.dim == 3):
             self.mg.c2[c] = ti.cast(faces[2], self.real)
+        self.mg.sink[c] = ti.cast(sink, self.real)
         self.mg.mask[c] = self._fixed[I]
+        self.b[c] = b
         self.x[c] = self.u[I]
-
-    @ti.func
-    def _rhs_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), q) -> ti.f64:
-        """b_c^2: the flux that the Dirichlet neighbours drive into free cell c."""
-        b = ti.f64(0.0)
-        if self.mg.mask[c] == 0:
-            for a in ti.static(range(self.dim)):
-                cf = ti.static((self.mg.c0, self.mg.c1, self.mg.c2)[a])
-                s = g[4 + a]
-                if self.mg.mask[c + s] != 0:
-                    b += cf[c] * self.x[c + s]
-                if self.mg.mask[c - s] != 0:
-                    b += cf[c - s] * self.x[c - s]
         return b * b
 
     @ti.func
     def _residual_cell(self, I, c, g, out: ti.template(), to_mg: ti.template(), q) -> ti.f64:
         r = ti.f64(0.0)
         if self.mg.mask[c] == 0:
-            r, d = self.mg.flux(self.x, c, g)
+            s, d = self.mg.apply(self.x, c, g)
+            r = self.b[c] + s
         out[c] = r
         if ti.static(to_mg):
             self.mg.r[c] = r
@@ -127,7 +128,8 @@ class PoissonSolver:
         r = ti.f64(0.0)
         v = src[c]
         if self.mg.mask[c] == 0:
-            r, d = self.mg.flux(src, c, g)
+            s, d = self.mg.apply(src, c, g)
+            r = self.b[c] + s
             v += omega * r / d
         dst[c] = v
         return r * r
@@ -135,8 +137,8 @@ class PoissonSolver:
     @ti.func
     def _sor_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), omega):
         if self.mg.mask[c] == 0:
-            s, d = self.mg.flux(self.x, c, g)
-            self.x[c] += omega * s / d
+            s, d = self.mg.apply(self.x, c, g)
+            self.x[c] += omega * (self.b[c] + s) / d
 
     @ti.func
     def _correct_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), q):
@@ -146,7 +148,7 @@ class PoissonSolver:
     def _matvec_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), q) -> ti.f64:
         ap = ti.f64(0.0)
         if self.mg.mask[c] == 0:  # p is 0 in Dirichlet cells: this is A_ff p
-            s, d = self.mg.flux(self.p, c, g)
+            s, d = self.mg.apply(self.p, c, g)
             ap = -s
         self.q[c] = ap
         return self.p[c] * ap
@@ -177,12 +179,8 @@ class PoissonSolver:
     # -- kernels ------------------------------------------------------------------------------
 
     @ti.kernel
-    def _load(self, g: GEOM, w: ti.types.vector(3, ti.f64)):
-        for_cells(g, -1, self.dim, self._load_cell, None, None, w)
-
-    @ti.kernel
-    def _rhs_sq(self, g: GEOM) -> ti.f64:
-        return sum_cells(g, self.dim, self._rhs_cell, None, None, 0)
+    def _load(self, g: GEOM, w: ti.types.vector(3, ti.f64)) -> ti.f64:
+        return sum_cells(g, self.dim, self._load_cell, None, None, w)
 
     @ti.kernel
     def _residual(self, g: GEOM, out: ti.template(), to_mg: ti.template()) -> ti.f64:
@@ -263,8 +261,7 @@ class PoissonSolver:
         self.kappa.from_numpy(np.ascontiguousarray(kappa, dtype=runtime.np_real()))
         self._fixed.from_numpy(fixed.astype(np.int8))
         self.u.from_numpy(start)
-        self._load(self.geom, self._weights)
-        bnorm = math.sqrt(self._rhs_sq(self.geom))
+        bnorm = math.sqrt(self._load(self.geom, self._weights))
         if bnorm == 0.0:  # all Dirichlet neighbours are 0: so is every free cell
             u = np.where(fixed, start, 0.0)
             self.u.from_numpy(u)

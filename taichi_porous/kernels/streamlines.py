@@ -444,6 +444,17 @@ class StreamlineTracer:
             _sample_kernel(self._vel, self._pad, self._lo, 1.0 / self._h, self.grid.planar, pts, out)
         return out
 
+    def padded_velocity(self, velocity: np.ndarray):
+        """What the sampler interpolates, for reference implementations: (axes, values) with axes
+        the per-axis node coordinates (m; ghost nodes half a cell outside each wall; x, y only
+        when planar) and values (len(ax0), len(ax1)[, len(ax2)], 3) the velocity at those nodes."""
+        self._load_velocity(velocity)
+        pad = _padded(self.grid.shape, self.grid.planar)
+        values = self._vel.to_numpy().reshape(*pad, 4)[..., :3]
+        axes = tuple(self.grid.origin[a] + (np.arange(pad[a]) - 0.5) * self.grid.spacing[a]
+                     for a in range(self.grid.ndim))
+        return axes, (values[:, :, 0] if self.grid.planar else values)
+
     def sampler(self, velocity: np.ndarray):
         """A callable (K, 3) -> (K, 3) sampling ``velocity`` (uploaded now), e.g. for ``seed_points``.
         Valid until the next upload of another velocity into this tracer."""

@@ -9,6 +9,8 @@ finds a plan. Without updates the commit window is the whole horizon.
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..scenario import Scenario
@@ -38,24 +40,52 @@ def _others_risk(ctx, first_slab: int, last_slab: int, gain: float) -> np.ndarra
     return np.clip(gain * frac, 0.0, 1.0).astype(np.float32)
 
 
+def land(ctx: Context, agent, state: AgentState, event):
+    """The agent after an emergency landing order at ``event.at``: its goal becomes the ground
+    point below it, its deadline ``at + within``; descending, it flies no faster than its climb
+    limit. A hover-capable UAV (v_min = 0) first hovers long enough to turn onto the descent at
+    omega_max (its leg starts then, and it is in its prediction set meanwhile). In a planar problem
+    it stops where it is (returns None: it holds there)."""
+    if ctx.grid.planar:
+        return None
+    v_max = min(agent.v_max, agent.climb_max) if agent.climb_max else agent.v_max
+    ground = (float(state.position[0]), float(state.position[1]), ctx.scenario.domain.min[2])
+    start = event.at
+    if agent.v_min == 0 and state.heading is not None:
+        down = np.array([0.0, 0.0, -1.0])
+        turn = float(np.arccos(np.clip(np.dot(state.heading, down), -1, 1)))
+        start = event.at + np.ceil(turn / agent.omega_max / ctx.scenario.time_step + 1) * ctx.scenario.time_step
+        state.heading = None  # it turns while hovering
+    return replace(agent, goal=ground, goal_candidates=(), arrival_time=event.at + event.within,
+                   start_time=start, v_max=v_max, v_min=min(agent.v_min, v_max))
+
+
 def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None) -> PlanResult:
     ctx = Context.build(scenario, options)
-    agents = scenario.agents
+    agents = list(scenario.agents)
     step = scenario.time_step
     horizon = scenario.horizon
-    if options.update_interval:
-        interval = max(step, round(options.update_interval / step) * step)
-        epochs = list(np.arange(0.0, horizon, interval))
-    else:
-        interval = None
-        epochs = [0.0]
+    interval = max(step, round(options.update_interval / step) * step) if options.update_interval else None
+    regular = list(np.arange(0.0, horizon, interval)) if interval else [0.0]
+    # an event is an information update for everyone: every agent replans from its state then
+    event_times = sorted({round(ev.at / step) * step for ev in scenario.events if ev.at < horizon})
+    epochs = sorted({round(t, 9) for t in regular + event_times})
     states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in agents}
     pieces: dict[str, list] = {a.id: [] for a in agents}
     failures: list[dict] = []
     say = progress or (lambda msg: None)
 
     for e, t_u in enumerate(epochs):
-        t_end = t_u + interval if interval else horizon
+        t_end = epochs[e + 1] if e + 1 < len(epochs) else horizon
+        for ev in scenario.events:
+            if abs(round(ev.at / step) * step - t_u) < 1e-9:
+                k = next(i for i, a in enumerate(agents) if a.id == ev.agent)
+                landed = land(ctx, agents[k], states[ev.agent], ev)
+                if landed is None:
+                    states[ev.agent].arrived, states[ev.agent].arrived_at = True, t_u
+                else:
+                    agents[k] = landed
+                    states[ev.agent].arrived = False
         active = [a for a in agents if not (states[a.id].arrived and scenario.after_arrival == "remove")]
         for s in states.values():
             s.time = t_u
@@ -110,7 +140,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 fam = own[a.id]
                 forbidden = forbidden_for(ctx, fam)
                 ctx.occupancy.clear_scratch()
-            if interval:
+            if interval:  # hard only over the commit window; without updates, over the whole flight
                 forbidden[:, commit_end_slab:] = False
             choice, reason = choose(ctx, a, st, fam, forbidden)
             if choice is None:
@@ -124,10 +154,11 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             if a.id not in choices:
                 continue
             c = choices[a.id]
-            if interval and t_end < a.start_time:
+            if t_end < a.start_time:
                 continue  # not yet in the airspace: its state stays its start
-            stop = min(t_end, c.arrival_time) if interval else c.arrival_time
+            stop = min(t_end, c.arrival_time)
             pieces[a.id].append((t_u, stop, c))
+            st.airborne = True
             if c.arrival_time <= t_end + 1e-9:
                 st.arrived, st.arrived_at = True, c.arrival_time
                 st.position = ctx.planar_point(c.vertices[-1])

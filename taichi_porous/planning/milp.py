@@ -41,8 +41,8 @@ from ..io.plan import AgentPlan, Plan
 from ..scenario import Box, Cylinder, Scenario, Sphere
 from .result import PlanResult, time_base
 
-_WINDOW, _AHEAD = 2, 0.0
-_TIE = 0.0  # a later metre costs up to 1 + _TIE: a unique timing (move early) without changing lengths
+_WINDOW = 1  # a violated disjunction enters the model with this many neighbouring intervals each side
+_SCOUT_GAP = 1e-2  # relative MIP gap of the scouting rounds
 NOTE = "point-mass model: no turn-rate or v_min constraint"
 _KEYS = ("time_limit", "steps", "polygon_sides", "separation_sides", "obstacle_sides", "mip_rel_gap", "lazy")
 
@@ -443,8 +443,7 @@ def _bounds(model: _Model, n_bin: int, z_ub=None) -> Bounds:
 
 def _objective(model: _Model, n_bin: int) -> np.ndarray:
     c = np.zeros(model.lay.n_cont + n_bin)
-    i, k = np.nonzero(model.lay.moving)
-    c[model.lay.lcol[i, k]] = 1.0 + _TIE * k / max(len(model.tl.tau) - 1, 1)
+    c[model.lay.lcol[model.lay.moving]] = 1.0
     return c
 
 
@@ -464,59 +463,62 @@ def _binary_rows(model: _Model, families: list[_Family]):
 
 
 def _solve(model: _Model, kw: dict, info: dict, phases: dict, say):
-    """Lazy rounds of MILPs, then the Kelley polish; returns (positions (N, K+1, dim) or None, failures)."""
+    """Lazy rounds of MILPs, then the polish; returns (positions (N, K+1, dim) or None, failures).
+
+    Scouting rounds use a loose gap (their solutions only serve to find violated disjunctions);
+    once one is conflict-free its active set is re-solved at ``mip_rel_gap``. Every round is a
+    relaxation of the full model, so the best of their dual bounds is a valid lower bound, and the
+    best conflict-free incumbent is returned with its gap to it when time runs out."""
     t0 = time.perf_counter()
     deadline = t0 + kw["time_limit"]
     fams = model.families
-    active = [np.zeros(len(f.i), bool) if kw["lazy"] else np.ones(len(f.i), bool) for f in fams]
+    active = [np.full(len(f.i), not kw["lazy"]) for f in fams]
     tol = 0.5 * model.margin
-    rnd, res = 0, None
-    while True:
+    gap = max(kw["mip_rel_gap"], _SCOUT_GAP)
+    best, bound, rnd, res = None, -np.inf, 0, None
+    while (left := deadline - time.perf_counter()) > 0:
         rnd += 1
         sub = [f.take(a) for f, a in zip(fams, active)]
         rows, n_bin, z_ub = _binary_rows(model, sub)
-        say(f"milp round {rnd}: {sum(int(a.sum()) for a in active)} disjunctions, {n_bin} binaries")
-        left = deadline - time.perf_counter()
-        if left <= 0:
-            res = None
-            break
-        cons = model.core.merged(rows)
+        say(f"milp round {rnd}: {sum(int(a.sum()) for a in active)} disjunctions, {n_bin} binaries, gap {gap:g}")
         integrality = np.concatenate([np.zeros(model.lay.n_cont), np.ones(n_bin)])
         res = milp(_objective(model, n_bin), integrality=integrality, bounds=_bounds(model, n_bin, z_ub),
-                   constraints=cons.constraint(model.lay.n_cont + n_bin),
-                   options={"time_limit": max(left, 1e-3), "mip_rel_gap": kw["mip_rel_gap"], "disp": False})
+                   constraints=model.core.merged(rows).constraint(model.lay.n_cont + n_bin),
+                   options={"time_limit": left, "mip_rel_gap": gap, "disp": False})
         info.update(rounds=rnd, binaries=n_bin)
         if res.x is None:
             break
+        dual = getattr(res, "mip_dual_bound", None)  # absent when there are no binaries (an LP)
+        bound = max(bound, res.fun if dual is None else dual)
         P = model.lay.positions(res.x)
         slack = [f.slack(P).max(axis=1) for f in fams]
-        bad = [(s < -tol) & ~a for s, a in zip(slack, active)]
-        if not any(b.any() for b in bad):
-            break
-        for f, a, s in zip(fams, active, slack):  # add the near-violated members and their neighbours in time
-            b = (s < _AHEAD * model.scn.separation) & ~a
+        if not any(((s < -tol) & ~a).any() for s, a in zip(slack, active)):
+            if best is None or res.fun < best[0]:
+                best = (res.fun, P)
+            if gap <= kw["mip_rel_gap"] or res.status != 0:
+                break
+            gap = kw["mip_rel_gap"]  # the scouting set is complete: now solve it tightly
+            continue
+        for f, a, s in zip(fams, active, slack):  # add the violated members and their neighbours in time
+            b = (s < -tol) & ~a
             grid = np.zeros((f.group.max() + 1 if len(f.group) else 0, len(model.tl.tau) + 1), bool)
             for dk in range(-_WINDOW, _WINDOW + 1):
                 grid[f.group[b], np.clip(f.k[b] + dk, 0, None)] = True
             a |= grid[f.group, f.k]
     info["seconds"] = time.perf_counter() - t0
     phases["milp"] = info["seconds"]
-    if res is None or res.x is None:
-        why = {2: "the MILP is infeasible (in its conservative model: polygonal separation and speed, "
-                  f"{len(model.tl.tau) - 1} decision steps)",
-               1: f"no conflict-free solution within the time limit of {kw['time_limit']:g} s"}
-        status = 1 if res is None else res.status
-        reason = why[status] if status in why else f"HiGHS: {res.message}"
+    if best is None:
+        infeasible = res is not None and res.status == 2
+        reason = ("the MILP is infeasible (in its conservative model: polygonal separation and speed, "
+                  f"{len(model.tl.tau) - 1} decision steps)") if infeasible else \
+            f"no conflict-free solution within the time limit of {kw['time_limit']:g} s ({rnd} rounds)"
         return None, [{"agent": "*", "reason": "milp: " + reason}]
-    if any(b.any() for b in bad):
-        return None, [{"agent": "*", "reason": f"milp: no conflict-free solution within the time limit of "
-                       f"{kw['time_limit']:g} s ({rnd} rounds)"}]
-    bound = getattr(res, "mip_dual_bound", None)  # absent when there are no binaries (an LP)
-    info.update(status="solved", optimal=bool(res.status == 0), objective=float(res.fun),
-                lower_bound=float(res.fun if bound is None else bound),
-                gap=float(getattr(res, "mip_gap", None) or 0.0))
+    objective = float(best[0])
+    rel = max(objective - bound, 0.0) / max(abs(objective), 1e-12)
+    info.update(status="solved", optimal=bool(rel <= kw["mip_rel_gap"] + 1e-12), objective=objective,
+                lower_bound=float(bound), gap=float(rel))
     t1 = time.perf_counter()
-    P = _polish(model, P)
+    P = _polish(model, best[1])
     phases["polish"] = time.perf_counter() - t1
     return P, []
 

@@ -56,15 +56,18 @@ class Slabs:
 
 
 def windows(family: Family, slabs: Slabs, t0: float, deadline: float, v_min: float, v_max: float,
-            after_arrival: str = "hold") -> np.ndarray:
+            after_arrival: str = "hold", present_from: float | None = None) -> np.ndarray:
     """(C, K, 2) float32 arc windows [lo, hi] per candidate and slab; lo > hi marks an empty window
-    (before t0, or after the deadline for a UAV that leaves on arrival)."""
+    (before t0, or after the deadline for a UAV that leaves on arrival). With ``present_from`` the
+    UAV is already in the airspace from then and waits at arc 0 until t0."""
     L = family.length[:, None]
     ta = np.maximum(slabs.edges[:-1], t0)[None, :]
     tb = np.maximum(slabs.edges[1:], t0)[None, :]
     lo = np.clip(np.maximum(v_min * (ta - t0), L - v_max * (deadline - ta)), 0, L)
     hi = np.clip(np.minimum(v_max * (tb - t0), L), 0, L)
     empty = (slabs.edges[1:] <= t0)[None, :].repeat(len(L), 0)
+    if present_from is not None:  # waiting at arc 0 from present_from to t0
+        empty &= (slabs.edges[1:] <= present_from)[None, :]
     if after_arrival == "remove":
         empty |= (slabs.edges[:-1] >= deadline)[None, :]
     lo = np.where(empty, 1.0, lo)

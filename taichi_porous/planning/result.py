@@ -37,12 +37,20 @@ def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> Pl
     for a in scn.agents:
         pos = np.full((len(t), 3), np.nan)
         for t_from, t_to, choice in pieces[a.id]:
-            sel = (t >= t_from - 1e-9) & (t <= t_to + 1e-9)
-            pos[sel] = choice.positions(t[sel])
+            sel = np.flatnonzero((t >= t_from - 1e-9) & (t <= t_to + 1e-9))
+            p = choice.positions(t[sel])
+            fine = np.isfinite(p[:, 0])  # a later piece may start with a hover: keep what is known
+            pos[sel[fine]] = p[fine]
         st = states[a.id]
+        # gaps between pieces while airborne are hovers (an emergency landing turning in place)
+        present = np.flatnonzero(np.isfinite(pos[:, 0]))
+        if present.size:
+            idx = np.maximum.accumulate(np.where(np.isfinite(pos[:, 0]), np.arange(len(t)), 0))
+            gap = (np.arange(len(t)) > present[0]) & (np.arange(len(t)) < present[-1]) & ~np.isfinite(pos[:, 0])
+            pos[gap] = pos[idx[gap]]
         if st.arrived:
             after = t > st.arrived_at + 1e-9
-            pos[after] = np.nan if scn.after_arrival == "remove" else ctx.planar_point(pieces[a.id][-1][2].vertices[-1])
+            pos[after] = np.nan if scn.after_arrival == "remove" else ctx.planar_point(st.position)
         if ctx.grid.planar:
             pos[:, 2] = np.where(np.isfinite(pos[:, 0]), scn.domain.min[2], np.nan)
         seg = np.linalg.norm(np.diff(pos, axis=0), axis=1)

@@ -41,6 +41,7 @@ class AgentState:
     heading: np.ndarray | None = None  # (3,) unit, None at the very start
     arrived: bool = False
     arrived_at: float | None = None
+    airborne: bool = False  # in the airspace already (hovering until its start_time if later)
 
 
 @dataclass(frozen=True)
@@ -142,7 +143,10 @@ def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int 
     ctx.solver_iterations.append(f.solve.iterations)
     ctx.solver_residuals.append(f.solve.relres)
     with ctx.timer.phase("candidates"):
-        slope_max = None if ctx.grid.planar or agent.climb_max is None else min(1.0, agent.climb_max / agent.v_max)
+        # |dz/ds| <= climb_max / v_max keeps |vz| <= climb_max at any speed up to v_max (none if >= 1)
+        slope_max = None
+        if not ctx.grid.planar and agent.climb_max is not None and agent.climb_max < agent.v_max:
+            slope_max = agent.climb_max / agent.v_max
         fam = build_family(ctx.grid, ctx.solid, f.lines.points.astype(float), f.lines.status == 1, start, goal,
                            arc_step=ctx.arc_step, curvature_max=agent.omega_max / agent.v_max,
                            slope_max=slope_max, max_length=max_length, slack=o.family_slack,
@@ -156,7 +160,7 @@ def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
         return
     t0 = max(state.time, agent.start_time)
     win = windows(fam, ctx.slabs, t0, agent.arrival_time if not state.arrived else t0, agent.v_min, agent.v_max,
-                  ctx.scenario.after_arrival)
+                  ctx.scenario.after_arrival, present_from=state.time if state.airborne else None)
     p = fam.vertices.shape[1]
     arc = (fam.arc_step[:, None] * np.arange(p)[None, :]).astype(np.float32)
     ctx.occupancy.mark(fam.vertices.astype(np.float32), np.full(fam.size, p, np.int32), arc, win, ctx.radius)
@@ -171,6 +175,13 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
     if fam.size == 0:
         return None, "own prediction set is empty: no streamline from start to goal is feasible"
     times, slab_of_step = ctx.slabs.nodes(t0, agent.arrival_time)
+    if len(times) > 2 and times[1] - times[0] < 0.5 * ctx.slabs.duration:
+        # a sliver of a first step (an event off the slab grid) cannot resolve [v_min, v_max] on
+        # the vertex lattice: merge it into the next step, which then avoids both slabs
+        k0, k1 = slab_of_step[0], slab_of_step[1]
+        forbidden = np.concatenate([forbidden, forbidden[:, k0:k0 + 1] | forbidden[:, k1:k1 + 1]], axis=1)
+        times = np.delete(times, 1)
+        slab_of_step = np.concatenate([[forbidden.shape[1] - 1], slab_of_step[2:]]).astype(np.int32)
     p = fam.vertices.shape[1]
     lo_stretch, hi_stretch = fam.stretch()
     with ctx.timer.phase("speed_profiles"):
