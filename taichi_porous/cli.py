@@ -326,6 +326,81 @@ def bench_trace(seeds, as_json, arch):
     click.echo(json.dumps(r, indent=None if as_json else 2))
 
 
+@bench.command(name="plan")
+@click.option("--agents", default="10,100", show_default=True, help="Comma-separated agent counts.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=None)
+@click.option("--json", "as_json", is_flag=True)
+@ARCH
+def bench_plan(agents, seed, update_interval, as_json, arch):
+    """Decentralized planning on a random 128x128x32 city: time per phase and peak memory per N."""
+    from .bench import plan as bench_plan_mod
+
+    try:
+        counts = [int(a) for a in agents.split(",")]
+    except ValueError:
+        raise InputError("<command line>", "--agents", agents, "comma-separated integers") from None
+    r = bench_plan_mod.run(counts, seed, update_interval, arch)
+    if as_json:
+        click.echo(json.dumps(r))
+        return
+    click.echo(f"{'agents':>7} {'status':>10} {'arrived':>8} {'wall s':>8} {'peak MB':>8}  phases (s)")
+    for row in r["rows"]:
+        ph = ", ".join(f"{k} {v:.2f}" for k, v in row["phases"].items())
+        click.echo(f"{row['agents']:>7} {row['status']:>10} {row['arrived']:>8} {row['wall_seconds']:>8.2f} "
+                   f"{row['peak_rss_mb']:>8.0f}  {ph}")
+    if "growth_exponent" in r:
+        click.echo(f"growth exponent of wall time in N: {r['growth_exponent']:.2f}")
+
+
+@main.group()
+def reproduce():
+    """The paper's experiments, our figures next to the paper's."""
+
+
+@reproduce.command(name="table1")
+@click.option("--agents", default="3,5,10", show_default=True)
+@click.option("--trials", type=click.IntRange(1, 1000), default=25, show_default=True)
+@click.option("--seed", type=int, default=0)
+@click.option("--json", "as_json", is_flag=True)
+@ARCH
+def reproduce_table1(agents, trials, seed, as_json, arch):
+    """Centralized PDE planner vs the MILP optimum (normalized cost, solve times)."""
+    _init(arch)
+    from . import reproduce as rep
+
+    r = rep.table1([int(a) for a in agents.split(",")], trials, seed)
+    click.echo(json.dumps(r) if as_json else rep.format_rows(
+        r["rows"], ["agents", "trials", "both_solved", "normalized_cost", "milp_seconds", "pde_seconds", "paper"]))
+
+
+@reproduce.command(name="table3")
+@click.option("--json", "as_json", is_flag=True)
+@ARCH
+def reproduce_table3(as_json, arch):
+    """Eight agents, decentralized with information updates every 1-4 s."""
+    _init(arch)
+    from . import reproduce as rep
+
+    r = rep.table3()
+    click.echo(json.dumps(r) if as_json else rep.format_rows(
+        r["rows"], ["update_interval", "status", "mission_time", "compute_seconds", "normalized_cost", "paper", "failure"]))
+
+
+@reproduce.command(name="fig6")
+@click.option("--json", "as_json", is_flag=True)
+@ARCH
+def reproduce_fig6(as_json, arch):
+    """The three strategies on the three-agent case."""
+    _init(arch)
+    from . import reproduce as rep
+
+    r = rep.fig6()
+    click.echo(json.dumps(r) if as_json else rep.format_rows(
+        r["rows"], ["method", "update_interval", "status", "total_length", "min_separation", "densest_time",
+                    "compute_seconds"]))
+
+
 @main.command()
 @click.option("--out-dir", type=click.Path(file_okay=False), default="taichi-porous-demo", show_default=True)
 @ARCH

@@ -10,7 +10,9 @@ forked after ``init``.
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -69,7 +71,8 @@ def init(arch: str | None = None, precision: str | None = None, threads: int | N
     if threads:
         kwargs["cpu_max_num_threads"] = int(threads)
     t0 = time.perf_counter()
-    ti.init(**kwargs)
+    with contextlib.redirect_stdout(sys.stderr):  # ti.init prints its arch to stdout
+        ti.init(**kwargs)
     chosen = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
     if arch != "auto" and arch != "cpu" and chosen != arch:
         raise RuntimeError(f"arch {arch!r} requested but Taichi fell back to {chosen!r}")

@@ -207,7 +207,8 @@ def test_uniform_medium_streamlines_reach_the_goal(planar):
     # Polyline length agrees with the stored points; straight-ish paths are at least the gap.
     seg = np.linalg.norm(np.diff(lines.points, axis=1), axis=-1)
     np.testing.assert_allclose(np.nansum(seg, axis=1), lines.length, rtol=1e-4)
-    assert lines.length[ok].min() >= np.linalg.norm(_ends(grid)[1] - _ends(grid)[0]) - 2 * r - 2 * grid.half_diagonal
+    start, goal = _ends(grid)
+    assert lines.length[ok].min() >= np.linalg.norm(goal - start) - 2 * r - 2 * grid.half_diagonal
     assert np.all(np.isnan(lines.points[0, lines.count[0]:]))
 
 
@@ -255,8 +256,8 @@ def test_statuses_of_constructed_cases():
     assert list(lines.status) == [sl.REACHED, sl.LEFT_DOMAIN, sl.STALLED]
     assert lines.count[1] == 0 and np.isclose(lines.points[2, lines.count[2] - 1, 0], grid.hi[0], atol=0.02)
     # TOO_LONG by length and by the point budget.
-    lines = tracer.trace(east, free, seeds[:1], far, 0.1, 0.02, 0.5)
-    assert lines.status[0] == sl.TOO_LONG and 0.5 < lines.length[0] <= 0.5 + 0.02 + 1e-6
+    lines = tracer.trace(east, free, seeds[:1], far, 0.1, 0.02, 0.51)
+    assert lines.status[0] == sl.TOO_LONG and 0.51 < lines.length[0] <= 0.51 + 0.02 + 1e-6
     short = sl.tracer_for(grid, 10).trace(east, free, seeds[:1], far, 0.1, 0.02, 10.0)
     assert short.status[0] == sl.TOO_LONG and short.count[0] == 10
     # HIT_SOLID: a wall of solid across the flow, and a seed inside solid.

@@ -85,10 +85,10 @@ def spsolve(system: System) -> np.ndarray:
     return system.expand(spla.spsolve(system.A.tocsc(), system.b))
 
 
-def obstacle_problem(n: int, planar: bool = False, contrast: float = 1e4):
+def obstacle_problem(n: int, planar: bool = False, contrast: float = 1e4, ball_radius: float = 0.06):
     """The benchmark's medium on the unit cube (square when planar), n cells per axis: a few boxes
     of kappa 1/contrast in kappa 1, a start ball (code 1) and a goal ball (code 2) of radius
-    0.06 between them. Returns (grid, kappa float64 (nx, ny, nz), dirichlet int8 (nx, ny, nz))."""
+    ``ball_radius`` (at least their centres' cells) between them. Returns (grid, kappa float64 (nx, ny, nz), dirichlet int8 (nx, ny, nz))."""
     shape = (n, n, 1) if planar else (n, n, n)
     grid = Grid((0.0, 0.0, 0.0), (1.0 / n, 1.0 / n, 1.0 if planar else 1.0 / n), shape)
     c = grid.centers()
@@ -106,7 +106,7 @@ def obstacle_problem(n: int, planar: bool = False, contrast: float = 1e4):
     dirichlet = np.zeros(shape, np.int8)
     for code, p in ((1, (0.15, 0.2, 0.3)), (2, (0.85, 0.8, 0.7))):
         d2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (0 if planar else (z - p[2]) ** 2)
-        ball = d2 <= 0.06**2
+        ball = d2 <= ball_radius**2
         ball[tuple(grid.cell_of(np.array([p[0], p[1], p[2] if not planar else 0.5])))] = True
         dirichlet[ball] = code
     return grid, kappa, dirichlet

@@ -13,7 +13,11 @@ Baseline: ``scipy.integrate.solve_ivp`` (RK45, ``max_step`` = the tracer's arc s
 event) of the same unit direction field, sampled by ``scipy.interpolate.RegularGridInterpolator``
 (linear) on the very nodes the Taichi sampler interpolates (``StreamlineTracer.padded_velocity``),
 one seed after another over ``baseline_seeds`` seeds spread over those that reach the goal; its
-steps are the accepted steps. ``ratio`` = Taichi steps/s over baseline steps/s.
+steps are the accepted steps. ``ratio`` = Taichi steps/s over baseline steps/s (wall clock).
+
+On a shared machine wall-clock rates fall with the load; ``steps_per_cpu_second`` (steps per
+second of process CPU time, all threads together) and ``load_average_1min`` tell the two apart:
+on idle cores the wall rate approaches ``threads * steps_per_cpu_second``.
 """
 import json
 import os
@@ -86,18 +90,22 @@ def run(seeds: int = 4096, runs: int = 5, baseline_seeds: int = 16) -> dict:
     pts = sl.seed_points(START, r + grid.half_diagonal, seeds, False, tracer.sampler(velocity))
 
     def trace():
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = tracer.trace(velocity, solid, pts, GOAL, r, step, max_length)
         runtime.sync()
-        return out, time.perf_counter() - t
+        return out, time.perf_counter() - t, time.process_time() - c
 
-    lines, first = trace()
-    times = [trace()[1] for _ in range(runs)]
+    lines, first, _ = trace()
+    timed = [trace()[1:] for _ in range(runs)]
+    times = [t for t, _ in timed]
     median = float(np.median(times))
+    cpu = float(np.median([c for _, c in timed]))
     total = int(lines.steps.sum())
     reached = np.flatnonzero(lines.reached)
     pick = reached[np.linspace(0, len(reached) - 1, min(baseline_seeds, len(reached))).astype(int)]
+    c0 = time.process_time()
     b_steps, b_seconds = _baseline(tracer, velocity, pts[pick], np.asarray(GOAL), r, step, max_length)
+    b_cpu = time.process_time() - c0
     rate, b_rate = total / median, b_steps / b_seconds
     return {
         "seeds": int(seeds),
@@ -108,6 +116,8 @@ def run(seeds: int = 4096, runs: int = 5, baseline_seeds: int = 16) -> dict:
         "compile_seconds": max(first - median, 0.0),
         "trace_seconds": median,
         "trace_seconds_all": times,
+        "steps_per_cpu_second": total / cpu,
+        "solve_ivp_steps_per_cpu_second": b_steps / b_cpu,
         "reached_fraction": float(lines.reached.mean()),
         "status_counts": {name: int(np.sum(lines.status == code)) for code, name in sl.STATUS_NAMES.items()},
         "grid": list(grid.shape),
@@ -121,7 +131,7 @@ def run(seeds: int = 4096, runs: int = 5, baseline_seeds: int = 16) -> dict:
                     "seconds": solve_seconds},
         "arch": info.arch,
         "threads": info.threads,
-        "load_average_1min": os.getloadavg()[0],
+        "load_average_1min": os.getloadavg()[0],  # > threads: other processes shared the cores
     }
 
 

@@ -17,16 +17,24 @@ is half the sum of the fine conductances it covers (the fine face kappas average
 face, rediscretised at twice the spacing); a coarse sink is the sum of its children's, so the
 coarse grid conducts into the Dirichlet set exactly what the fine grid does (with a few Dirichlet
 cells the slowest error is almost constant, and this is what damps it); a coarse cell is Dirichlet
-when all its children are. Interpolation is (tri)linear between cell centres, restriction its
-transpose. The smoother is red-black Gauss-Seidel/SOR, red-then-black before the coarse
-correction and black-then-red after it, and the coarsest level gets symmetric lexicographic
-Gauss-Seidel sweeps, so the V-cycle is a symmetric operator and can precondition CG.
+when all its children are.
+
+Cycle. Transfers are piecewise constant (restriction sums the children's residuals, prolongation
+injects, ``R = P^T``): unlike (tri)linear interpolation they never smear a correction across a
+kappa jump of 1e4, which made linear-interpolation cycles diverge on obstacle problems. They make
+the V-cycle's rate degrade with depth, so the default is the W-cycle (``gamma = 2``), which in 3D
+costs barely more (each coarser level has 1/8 of the cells) and converges independently of the grid
+size. The smoother is red-black Gauss-Seidel (``nu`` sweeps red-then-black before the coarse
+correction, black-then-red after it); the coarsest level (at most 4 cells per axis) gets symmetric
+lexicographic Gauss-Seidel sweeps from zero. So the cycle is a symmetric operator and can
+precondition CG.
 
 Loops. On CPUs a thread walks a row of the last grid axis (contiguous in memory, no index
 division per cell); on GPUs one thread per cell.
 """
 from dataclasses import dataclass
 
+import numpy as np
 import taichi as ti
 
 from .. import runtime
@@ -34,6 +42,9 @@ from ..grid import Grid
 
 GEOM = ti.types.vector(7, ti.i32)  # (offset, nx, ny, nz, stride_x, stride_y, stride_z)
 COARSEST_MAX_CELLS_PER_AXIS = 4
+# child offsets within a coarse cell, per dimension
+_OFFSETS = {2: tuple((i, j, 0) for i in (0, 1) for j in (0, 1)),
+            3: tuple((i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1))}
 
 
 def _row_loops() -> bool:
@@ -60,16 +71,13 @@ class Layout:
         return Layout((nx, ny, nz), int(offset), strides, size)
 
     @property
-    def geom(self):
-        return GEOM(self.offset, *self.shape, *self.strides)
-
-    @property
     def cells(self) -> int:
         return self.shape[0] * self.shape[1] * self.shape[2]
 
 
 def layouts(grid: Grid) -> list[Layout]:
-    """Levels from ``grid`` down to the first with at most COARSEST_MAX_CELLS_PER_AXIS per axis."""
+    """Levels from ``grid`` down to the first with at most COARSEST_MAX_CELLS_PER_AXIS per axis,
+    stored one after the other from flat index 0."""
     out = [Layout.of(grid.shape, 0, grid.planar)]
     g = grid
     while max(g.shape) > COARSEST_MAX_CELLS_PER_AXIS:
@@ -140,52 +148,98 @@ def sum_cells(g, dim: ti.template(), body: ti.template(), a: ti.template(), b: t
 
 @ti.data_oriented
 class Hierarchy:
-    """Fields and kernels of all levels. ``c0, c1, c2, mask`` of level 0 and ``r`` of level 0 are
-    written by the owner (the Poisson solver); ``setup()`` builds the coarse levels, ``vcycle()``
-    overwrites ``e`` of level 0 with one V-cycle's approximation of ``A^-1 r``."""
+    """Fields and kernels of all levels, sized for ``capacity`` padded cells (all levels together)
+    and shared by every grid of one dimension that fits: kernels are compiled per Hierarchy, not
+    per grid. ``bind(levels)`` selects the grid; its level 0's ``c0, c1, c2, sink, mask`` and ``r``
+    are written by the owner (the Poisson solver); ``setup()`` builds the coarse levels, ``cycle()``
+    overwrites level 0's ``e`` with one cycle's approximation of ``A^-1 r``. Attributes: ``nu``
+    smoothing sweeps before and after the coarse correction, ``gamma`` coarse cycles per level
+    (1: V, 2: W), ``omega`` smoother relaxation, ``coarse_sweeps`` symmetric Gauss-Seidel sweeps on
+    the coarsest level."""
 
-    def __init__(self, grid: Grid, nu: int = 2, gamma: int = 2, omega: float = 1.0, coarse_sweeps: int = 40) -> None:
+    MAX_LEVELS = 32
+
+    def __init__(self, dim: int, capacity: int, builder: ti.FieldsBuilder) -> None:
+        """Fields are placed in ``builder`` (finalised, and destroyed, by the owner)."""
         runtime.ensure()
-        self.grid = grid
-        self.dim = grid.ndim
+        self.dim = int(dim)
         self.real = runtime.real_dtype()
-        self.levels = layouts(grid)
-        self.nu, self.omega, self.coarse_sweeps = int(nu), float(omega), int(coarse_sweeps)
-        self.gamma = int(gamma)
+        self.capacity = int(capacity)
+        self.levels: list[Layout] = []
+        self.nu, self.gamma, self.omega, self.coarse_sweeps = 2, 2, 1.0, 40
 
-        total = self.levels[-1].offset + self.levels[-1].size
-        self.e = ti.field(self.real, total)  # correction
-        self.r = ti.field(self.real, total)  # right-hand side (residual being corrected)
-        self.c0 = ti.field(self.real, total)
-        self.c1 = ti.field(self.real, total)
-        self.c2 = ti.field(self.real, total) if self.dim == 3 else None
-        self.sink = ti.field(self.real, total)  # conductance into Dirichlet neighbours
-        self.mask = ti.field(ti.i8, total)  # != 0: Dirichlet cell
+        def make(dtype):
+            f = ti.field(dtype)
+            builder.dense(ti.i, self.capacity).place(f)
+            return f
+
+        self.e = make(self.real)  # correction
+        self.r = make(self.real)  # right-hand side (residual being corrected)
+        self.c0 = make(self.real)
+        self.c1 = make(self.real)
+        self.c2 = make(self.real) if self.dim == 3 else None
+        self.sink = make(self.real)  # conductance into Dirichlet neighbours
+        self.mask = make(ti.i8)  # != 0: Dirichlet cell
+        # level geometries live in a field: a vector kernel argument costs ~50 us per launch
+        self.geoms = GEOM.field()
+        builder.dense(ti.i, self.MAX_LEVELS).place(self.geoms)
+
+    def fields(self) -> list:
+        return [f for f in (self.e, self.r, self.c0, self.c1, self.c2, self.sink, self.mask) if f is not None]
+
+    def bind(self, levels: list) -> bool:
+        """Use the storage for ``levels`` (from ``layouts``); True if that changed the binding, in
+        which case every field was zeroed (ghost cells must read 0)."""
+        if levels == self.levels:
+            return False
+        end = levels[-1].offset + levels[-1].size
+        if end > self.capacity or len(levels) > self.MAX_LEVELS:
+            raise ValueError(f"{end} padded cells in {len(levels)} levels exceed this hierarchy")
+        table = np.zeros((self.MAX_LEVELS, 7), np.int32)
+        for l, lay in enumerate(levels):
+            table[l] = (lay.offset, *lay.shape, *lay.strides)
+        self.geoms.from_numpy(table)
+        for f in self.fields():
+            f.fill(0)
+        self.levels = list(levels)
+        return True
 
     # -- stencil -------------------------------------------------------------------------------
+
+    @ti.func
+    def strides(self, g):
+        """Flat-index offsets of the +x, +y, +z neighbours; the last axis is contiguous (a compile
+        time 1, which lets the compiler merge the neighbour loads)."""
+        sx, sy, sz = g[4], g[5], 1
+        if ti.static(self.dim == 2):
+            sy = 1
+        return sx, sy, sz
 
     @ti.func
     def apply(self, u: ti.template(), c, g):
         """(-(A u)_c, A_cc) at flat index c of level g, for any field u laid out like level g (the
         first in u's dtype)."""
+        sx, sy, sz = self.strides(g)
         uc = u[c]
-        gp0, gm0 = self.c0[c], self.c0[c - g[4]]
-        gp1, gm1 = self.c1[c], self.c1[c - g[5]]
-        s = gp0 * (u[c + g[4]] - uc) + gm0 * (u[c - g[4]] - uc) \
-            + gp1 * (u[c + g[5]] - uc) + gm1 * (u[c - g[5]] - uc)
-        d = gp0 + gm0 + gp1 + gm1 + self.sink[c]
+        gp0, gm0 = self.c0[c], self.c0[c - sx]
+        gp1, gm1 = self.c1[c], self.c1[c - sy]
+        sk = self.sink[c]
+        s = gp0 * (u[c + sx] - uc) + gm0 * (u[c - sx] - uc) \
+            + gp1 * (u[c + sy] - uc) + gm1 * (u[c - sy] - uc) - sk * uc
+        d = gp0 + gm0 + gp1 + gm1 + sk
         if ti.static(self.dim == 3):
-            gp2, gm2 = self.c2[c], self.c2[c - g[6]]
-            s += gp2 * (u[c + g[6]] - uc) + gm2 * (u[c - g[6]] - uc)
+            gp2, gm2 = self.c2[c], self.c2[c - sz]
+            s += gp2 * (u[c + sz] - uc) + gm2 * (u[c - sz] - uc)
             d += gp2 + gm2
-        return s - self.sink[c] * uc, d
+        return s, d
 
     @ti.func
     def diag(self, c, g):
         """A_cc at flat index c of level g."""
-        d = self.c0[c] + self.c0[c - g[4]] + self.c1[c] + self.c1[c - g[5]] + self.sink[c]
+        sx, sy, sz = self.strides(g)
+        d = self.c0[c] + self.c0[c - sx] + self.c1[c] + self.c1[c - sy] + self.sink[c]
         if ti.static(self.dim == 3):
-            d += self.c2[c] + self.c2[c - g[6]]
+            d += self.c2[c] + self.c2[c - sz]
         return d
 
     # -- smoothing ----------------------------------------------------------------------------
@@ -194,7 +248,7 @@ class Hierarchy:
     def _relax(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), omega):
         if self.mask[c] == 0:
             s, d = self.apply(self.e, c, g)
-            self.e[c] += omega * (self.r[c] + s) / d
+            self.e[c] = self.e[c] + omega * (self.r[c] + s) / d
 
     @ti.func
     def _relax_from_zero(self, I, c, g, color: ti.template(), unused_b: ti.template(), omega):
@@ -205,7 +259,8 @@ class Hierarchy:
         self.e[c] = v
 
     @ti.kernel
-    def _smooth(self, g: GEOM, color: ti.template(), first: ti.template(), omega: ti.f64):
+    def _smooth(self, level: ti.i32, color: ti.template(), first: ti.template(), omega: ti.f64):
+        g = self.geoms[level]
         w = ti.cast(omega, self.real)
         if ti.static(first):
             for_cells(g, -1, self.dim, self._relax_from_zero, color, None, w)
@@ -214,73 +269,68 @@ class Hierarchy:
 
     def sweep(self, level: int, order: str = "rb", first: bool = False) -> None:
         """One red-black sweep of level ``level`` in ``order`` ("rb" or "br"); ``first``: e = 0 before."""
-        g = self.levels[level].geom
         colors = (0, 1) if order == "rb" else (1, 0)
-        self._smooth(g, colors[0], first, self.omega)
-        self._smooth(g, colors[1], False, self.omega)
+        self._smooth(level, colors[0], first, self.omega)
+        self._smooth(level, colors[1], False, self.omega)
 
     # -- transfers ----------------------------------------------------------------------------
 
     @ti.func
-    def _children_range(self, I, gf):
-        """Per axis: first child index and child count (1 or 2) of coarse cell I in level gf."""
-        lo = ti.Vector([0, 0, 0])
-        cnt = ti.Vector([1, 1, 1])
+    def _child(self, I, gf, d: ti.template()):
+        """(exists, flat index) of the child of coarse cell I at offset d (0 or 1 per axis, static)
+        in fine level gf; an axis of one fine cell is not coarsened."""
+        ok = True
+        J = ti.Vector([I[0], I[1], I[2]])
         for a in ti.static(range(3)):
             if gf[1 + a] > 1:
-                lo[a] = 2 * I[a]
-                cnt[a] = ti.min(2, gf[1 + a] - 2 * I[a])
-            else:
-                lo[a] = I[a]
-        return lo, cnt
+                J[a] = 2 * I[a] + d[a]
+                ok = ok and J[a] < gf[1 + a]
+            elif ti.static(d[a] == 1):
+                ok = False
+        return ok, flat_index(gf, J[0], J[1], J[2])
 
     @ti.func
     def _coarsen_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gf):
-        lo, cnt = self._children_range(I, gf)
         m = 1
         sk = ti.cast(0, self.real)
-        g0 = ti.cast(0, self.real)
-        g1 = ti.cast(0, self.real)
-        g2 = ti.cast(0, self.real)
-        for di, dj, dk in ti.ndrange(cnt[0], cnt[1], cnt[2]):
-            f = flat_index(gf, lo[0] + di, lo[1] + dj, lo[2] + dk)
-            m = ti.min(m, ti.cast(self.mask[f] != 0, ti.i32))
-            sk += self.sink[f]
-            # the fine faces on the coarse cell's +a face: children with the last index along a
-            if di == cnt[0] - 1 and cnt[0] == 2:
-                g0 += self.c0[f]
-            if dj == cnt[1] - 1 and cnt[1] == 2:
-                g1 += self.c1[f]
-            if ti.static(self.dim == 3):
-                if dk == cnt[2] - 1 and cnt[2] == 2:
-                    g2 += self.c2[f]
+        faces = ti.Vector([0.0, 0.0, 0.0], dt=self.real)
+        for d in ti.static(_OFFSETS[self.dim]):
+            ok, f = self._child(I, gf, d)
+            if ok:
+                m = ti.min(m, ti.cast(self.mask[f] != 0, ti.i32))
+                sk += self.sink[f]
+                # children on the +a side carry the fine faces of the coarse +a face; a coarse
+                # cell without such a child is the last along a: that face is the wall
+                for a in ti.static(range(self.dim)):
+                    if ti.static(d[a] == 1):
+                        faces[a] += ti.static((self.c0, self.c1, self.c2)[a])[f]
         self.mask[c] = ti.cast(m, ti.i8)
         self.sink[c] = sk
-        # a coarse cell with a single child along a is the last one: its +a face is the wall
-        self.c0[c] = 0.5 * g0
-        self.c1[c] = 0.5 * g1
+        self.c0[c] = 0.5 * faces[0]
+        self.c1[c] = 0.5 * faces[1]
         if ti.static(self.dim == 3):
-            self.c2[c] = 0.5 * g2
+            self.c2[c] = 0.5 * faces[2]
 
     @ti.kernel
-    def _coarsen(self, gf: GEOM, gc: GEOM):
+    def _coarsen(self, fine: ti.i32):
+        gf, gc = self.geoms[fine], self.geoms[fine + 1]
         for_cells(gc, -1, self.dim, self._coarsen_cell, None, None, gf)
 
     @ti.func
     def _restrict_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gf):
         # r_coarse = P^T (r - A e)_fine: the sum of the children's residuals
-        lo, cnt = self._children_range(I, gf)
         acc = ti.cast(0, self.real)
         if self.mask[c] == 0:
-            for di, dj, dk in ti.ndrange(cnt[0], cnt[1], cnt[2]):
-                f = flat_index(gf, lo[0] + di, lo[1] + dj, lo[2] + dk)
-                if self.mask[f] == 0:
-                    s, d = self.apply(self.e, f, gf)
+            for d in ti.static(_OFFSETS[self.dim]):
+                ok, f = self._child(I, gf, d)
+                if ok and self.mask[f] == 0:
+                    s, diag = self.apply(self.e, f, gf)
                     acc += self.r[f] + s
         self.r[c] = acc
 
     @ti.kernel
-    def _restrict(self, gf: GEOM, gc: GEOM):
+    def _restrict(self, fine: ti.i32):
+        gf, gc = self.geoms[fine], self.geoms[fine + 1]
         for_cells(gc, -1, self.dim, self._restrict_cell, None, None, gf)
 
     @ti.func
@@ -289,18 +339,20 @@ class Hierarchy:
             J = ti.Vector([I[0], I[1], I[2]])
             for a in ti.static(range(3)):
                 if g[1 + a] > 1:
-                    J[a] = I[a] // 2
-            self.e[c] += self.e[flat_index(gc, J[0], J[1], J[2])]
+                    J[a] = I[a] >> 1
+            self.e[c] = self.e[c] + self.e[flat_index(gc, J[0], J[1], J[2])]
 
     @ti.kernel
-    def _prolong(self, gf: GEOM, gc: GEOM):
+    def _prolong(self, fine: ti.i32):
+        gf, gc = self.geoms[fine], self.geoms[fine + 1]
         for_cells(gf, -1, self.dim, self._prolong_cell, None, None, gc)
 
     @ti.kernel
-    def _coarse_solve(self, g: GEOM, sweeps: ti.i32):
-        # a handful of cells: one thread, symmetric Gauss-Seidel (forward then backward) from 0
+    def _coarse_solve(self, level: ti.i32, sweeps: ti.i32):
+        # at most 4^3 cells: one thread, symmetric Gauss-Seidel (forward then backward) from 0
         ti.loop_config(serialize=True)
         for _ in range(1):
+            g = self.geoms[level]
             for i, j, k in ti.ndrange(g[1], g[2], g[3]):
                 self.e[flat_index(g, i, j, k)] = 0
             for _sweep in range(sweeps):
@@ -310,37 +362,36 @@ class Hierarchy:
                     if self.mask[c] == 0:
                         s, d = self.apply(self.e, c, g)
                         if d > 0:
-                            self.e[c] += (self.r[c] + s) / d
+                            self.e[c] = self.e[c] + (self.r[c] + s) / d
 
     # -- host ---------------------------------------------------------------------------------
 
     def setup(self) -> None:
         """Coarse conductances and masks from level 0's (call after level 0 changed)."""
-        for fine, coarse in zip(self.levels[:-1], self.levels[1:]):
-            self._coarsen(fine.geom, coarse.geom)
+        for fine in range(len(self.levels) - 1):
+            self._coarsen(fine)
 
-    def vcycle(self) -> None:
-        """e(level 0) <- V(nu, nu) approximation of A^-1 r(level 0)."""
-        self.cycle(0, True)
-
-    def cycle(self, l: int, from_zero: bool) -> None:
+    def cycle(self, level: int = 0, from_zero: bool = True) -> None:
+        """e(level) <- one cycle's approximation of A^-1 r(level), starting from e = 0 or, when
+        ``from_zero`` is False, improving the e already there."""
         lv = self.levels
-        if l == len(lv) - 1:
-            self._coarse_solve(lv[-1].geom, self.coarse_sweeps)
+        if level == len(lv) - 1:
+            self._coarse_solve(len(lv) - 1, self.coarse_sweeps)
             return
         for s in range(self.nu):
-            self.sweep(l, "rb", first=(from_zero and s == 0))
-        self._restrict(lv[l].geom, lv[l + 1].geom)
-        for visit in range(self.gamma if l + 2 < len(lv) else 1):
-            self.cycle(l + 1, visit == 0)
-        self._prolong(lv[l].geom, lv[l + 1].geom)
+            self.sweep(level, "rb", first=(from_zero and s == 0))
+        self._restrict(level)
+        # the coarsest level is solved, not iterated: one visit suffices
+        for visit in range(self.gamma if level + 2 < len(lv) else 1):
+            self.cycle(level + 1, visit == 0)
+        self._prolong(level)
         for _ in range(self.nu):
-            self.sweep(l, "br")
+            self.sweep(level, "br")
 
     def bytes_per_sweep(self, level: int = 0) -> int:
         """Bytes one full red-black sweep must move at least: e read and written, r, the
-        conductances and the mask read once each (each half sweep touches every cache line, so
-        the true traffic is up to twice this)."""
+        conductances, the sink and the mask read once each (each half sweep touches every cache
+        line, so the true traffic is up to twice this)."""
         n = self.levels[level].cells
         fb = 8 if self.real == ti.f64 else 4
-        return n * (fb * (3 + self.dim) + 1)
+        return n * (fb * (4 + self.dim) + 1)

@@ -5,20 +5,21 @@ harmonic mean of their permeabilities times ``area / distance`` (per-axis spacin
 flux; Dirichlet cells hold fixed values (``dirichlet`` code 1: u = 1, start ball; 2: u = 0, goal
 ball). The unknowns are the free cells: ``A u_f = b`` with ``b`` the Dirichlet neighbours' flux.
 
-Solvers (``method``): weighted Jacobi, red-black SOR, geometric multigrid V-cycles ("mg") and CG
-preconditioned by one V-cycle ("mgpcg", the default). All stop when the relative residual
-``||b - A u|| / ||b||`` is at most ``tol`` or after ``max_iter`` iterations (then ``relres`` says
-how far they got); NaN or divergence raises ``SolverError`` with the residual history.
+Solvers (``method``): weighted Jacobi, red-black SOR, geometric multigrid cycles ("mg", see
+multigrid.py: W-cycles by default) and CG preconditioned by one cycle ("mgpcg", the default). All
+stop when the relative residual ``||b - A u|| / ||b||`` is at most ``tol`` or after ``max_iter``
+iterations (then ``relres`` says how far they got); NaN or divergence raises ``SolverError`` with
+the residual history.
 
 Precision. The iterate, the residual and the CG vectors are float64 whatever the runtime precision;
-the multigrid hierarchy (the preconditioner and the coefficients) uses the runtime float type.
-A float32 iterate cannot be rounded to better than about ``1e-7 * ||A|| ||u||``, which for a few
-Dirichlet cells (small ``||b||``) on a large grid is a relative residual above 1e-6; a float32
-V-cycle correcting a float64 iterate reaches any tolerance down to about 1e-12.
+the multigrid hierarchy (the preconditioner and the stored coefficients) uses the runtime float
+type. A float32 iterate cannot be rounded to better than about ``1e-7 * ||A|| ||u||``, which with a
+few Dirichlet cells (a small ``||b||``) on a large grid is a relative residual above 1e-6; float32
+multigrid correcting a float64 iterate reaches any tolerance down to about 1e-12.
 
-Fields are allocated once per grid (``solver_for`` caches one solver per Grid) and reused.
-After ``solve`` the Taichi fields ``PoissonSolver.u`` (float64) and ``PoissonSolver.kappa`` (runtime
-float), both (nx, ny, nz), hold the solution and the permeability for kernels that read them.
+Storage. The fields live in one workspace per dimension (2 or 3), sized for the largest grid seen
+so far and shared by all grids, so the kernels compile once per workspace, not once per grid;
+``solver_for(grid)`` caches the light per-grid solver. Host data crosses as numpy arrays.
 """
 import functools
 import math
@@ -31,11 +32,13 @@ import taichi as ti
 from .. import runtime
 from ..errors import SolverError
 from ..grid import Grid
-from .multigrid import GEOM, Hierarchy, for_cells, sum_cells
+from .multigrid import Hierarchy, flat_index, for_cells, layouts, sum_cells
 from .permeability import harmonic
 
 METHODS = ("mgpcg", "mg", "sor", "jacobi")
 DIVERGED = 1e4  # a relative residual this many times above max(initial, 1) counts as divergence
+JACOBI_BATCH = 8  # Jacobi iterations per kernel launch (even)
+MIN_CAPACITY = 1 << 18  # padded cells of a first workspace
 
 
 @dataclass(frozen=True)
@@ -53,64 +56,76 @@ class SolveResult:
 
 
 @ti.data_oriented
-class PoissonSolver:
-    """Solves ``-div(kappa grad u) = 0`` on ``grid`` with Dirichlet cells; fields made once.
+class _Workspace:
+    """Fields and kernels for any grid of one dimension with at most ``capacity`` padded cells
+    (all multigrid levels): the hierarchy plus float64 iterate ``x``, direction ``p`` (Jacobi's
+    second iterate), residual ``res``, ``q = A p`` and right-hand side ``b``, all in level 0's
+    layout."""
 
-    Tunables (attributes): ``jacobi_omega`` (0.9), ``sor_omega`` (None: 2 / (1 + sin(pi / n_max))),
-    and the multigrid's ``mg.nu`` (sweeps before and after the coarse correction), ``mg.omega``,
-    ``mg.coarse_sweeps``.
-    """
-
-    def __init__(self, grid: Grid) -> None:
-        runtime.ensure()
-        self.grid = grid
-        self.mg = Hierarchy(grid)
-        self.dim = self.mg.dim
+    def __init__(self, dim: int, capacity: int) -> None:
+        self.dim = dim
+        self.capacity = capacity
+        builder = ti.FieldsBuilder()
+        self.mg = Hierarchy(dim, capacity, builder)
         self.real = self.mg.real
-        self.geom = self.mg.levels[0].geom
-        size = self.mg.levels[0].size
-        # iterate, CG direction (and Jacobi's second iterate), residual, A p, right-hand side
-        self.x, self.p, self.res, self.q, self.b = (ti.field(ti.f64, size) for _ in range(5))
-        self.u = ti.field(ti.f64, grid.shape)  # solution out, Dirichlet values and x0 in
-        self.kappa = ti.field(self.real, grid.shape)
-        self._fixed = ti.field(ti.i8, grid.shape)
-        h = np.asarray(grid.spacing, float)[: self.dim]
-        # flux-form face weight area / distance per axis, scaled by h_min^2 / volume (any constant
-        # scale leaves the solution and the relative residual unchanged)
-        w = (h.min() / h) ** 2
-        self._weights = ti.Vector(list(w) + [0.0] * (3 - self.dim), dt=ti.f64)
-        self.jacobi_omega = 0.9
-        self.sor_omega = None
+        self.x, self.p, self.res, self.q, self.b = (ti.field(ti.f64) for _ in range(5))
+        for f in (self.x, self.p, self.res, self.q, self.b):
+            builder.dense(ti.i, capacity).place(f)
+        self._tree = builder.finalize()
+
+    def destroy(self) -> None:
+        """Free the fields (the workspace is unusable afterwards)."""
+        self._tree.destroy()
+
+    def bind(self, levels) -> None:
+        if self.mg.bind(levels):
+            for f in (self.x, self.p, self.res, self.q, self.b):
+                f.fill(0)
+
+    # -- host data in and out (once per solve; ndarrays: compiled once, any shape) -------------
+
+    @ti.kernel
+    def _load(self, kappa: ti.types.ndarray(dtype=ti.f64, ndim=3), fixed: ti.types.ndarray(dtype=ti.i8, ndim=3),
+              start: ti.types.ndarray(dtype=ti.f64, ndim=3), w: ti.types.vector(3, ti.f64)) -> ti.f64:
+        """Level-0 conductances (faces to Dirichlet cells moved into the sink), mask, b and x;
+        returns ||b||^2."""
+        g = self.mg.geoms[0]
+        bb = ti.f64(0.0)
+        for i, j, k in ti.ndrange(g[1], g[2], g[3]):
+            I = ti.Vector([i, j, k])
+            c = flat_index(g, i, j, k)
+            free = fixed[I] == 0
+            faces = ti.Vector([0.0, 0.0, 0.0], dt=ti.f64)
+            sink = ti.f64(0.0)
+            b = ti.f64(0.0)
+            for a in ti.static(range(self.dim)):
+                for side in ti.static((-1, 1)):
+                    J = I + side * ti.Vector.unit(3, a, ti.i32)
+                    if free and 0 <= J[a] < g[1 + a]:
+                        G = w[a] * harmonic(kappa[I], kappa[J])
+                        if fixed[J] != 0:
+                            sink += G
+                            b += G * start[J]
+                        elif ti.static(side == 1):
+                            faces[a] = G
+            self.mg.c0[c] = ti.cast(faces[0], self.real)
+            self.mg.c1[c] = ti.cast(faces[1], self.real)
+            if ti.static(self.dim == 3):
+                self.mg.c2[c] = ti.cast(faces[2], self.real)
+            self.mg.sink[c] = ti.cast(sink, self.real)
+            self.mg.mask[c] = fixed[I]
+            self.b[c] = b
+            self.x[c] = start[I]
+            bb += b * b
+        return bb
+
+    @ti.kernel
+    def _extract(self, out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+        g = self.mg.geoms[0]
+        for i, j, k in ti.ndrange(g[1], g[2], g[3]):
+            out[i, j, k] = self.x[flat_index(g, i, j, k)]
 
     # -- cell bodies (see multigrid.for_cells) ------------------------------------------------
-
-    @ti.func
-    def _load_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), w) -> ti.f64:
-        """Level-0 conductances, sink, mask, b and x of cell I; returns b^2."""
-        free = self._fixed[I] == 0
-        k = ti.cast(self.kappa[I], ti.f64)
-        faces = ti.Vector([0.0, 0.0, 0.0], dt=ti.f64)
-        sink = ti.f64(0.0)
-        b = ti.f64(0.0)
-        for a in ti.static(range(self.dim)):
-            for side in ti.static((-1, 1)):
-                J = I + side * ti.Vector.unit(3, a, ti.i32)
-                if 0 <= J[a] < g[1 + a]:
-                    G = w[a] * harmonic(k, ti.cast(self.kappa[J], ti.f64))
-                    if free and self._fixed[J] != 0:
-                        sink += G
-                        b += G * self.u[J]
-                    elif ti.static(side == 1) and free:
-                        faces[a] = G
-        self.mg.c0[c] = ti.cast(faces[0], self.real)
-        self.mg.c1[c] = ti.cast(faces[1], self.real)
-        if ti.static(self.dim == 3):
-            self.mg.c2[c] = ti.cast(faces[2], self.real)
-        self.mg.sink[c] = ti.cast(sink, self.real)
-        self.mg.mask[c] = self._fixed[I]
-        self.b[c] = b
-        self.x[c] = self.u[I]
-        return b * b
 
     @ti.func
     def _residual_cell(self, I, c, g, out: ti.template(), to_mg: ti.template(), q) -> ti.f64:
@@ -120,7 +135,7 @@ class PoissonSolver:
             r = self.b[c] + s
         out[c] = r
         if ti.static(to_mg):
-            self.mg.r[c] = r
+            self.mg.r[c] = ti.cast(r, self.real)
         return r * r
 
     @ti.func
@@ -138,11 +153,19 @@ class PoissonSolver:
     def _sor_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), omega):
         if self.mg.mask[c] == 0:
             s, d = self.mg.apply(self.x, c, g)
-            self.x[c] += omega * (self.b[c] + s) / d
+            self.x[c] = self.x[c] + omega * (self.b[c] + s) / d
+
+    @ti.func
+    def _sink_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), q) -> ti.f64:
+        return ti.cast(self.mg.sink[c], ti.f64) if self.mg.mask[c] == 0 else 0.0
+
+    @ti.func
+    def _diag_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), q) -> ti.f64:
+        return ti.cast(self.mg.diag(c, g), ti.f64) if self.mg.mask[c] == 0 else 0.0
 
     @ti.func
     def _correct_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), q):
-        self.x[c] += self.mg.e[c]  # e is 0 in Dirichlet cells
+        self.x[c] = self.x[c] + self.mg.e[c]  # e is 0 in Dirichlet cells
 
     @ti.func
     def _matvec_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), q) -> ti.f64:
@@ -155,10 +178,10 @@ class PoissonSolver:
 
     @ti.func
     def _cg_update_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), alpha) -> ti.f64:
-        self.x[c] += alpha * self.p[c]
+        self.x[c] = self.x[c] + alpha * self.p[c]
         r = self.res[c] - alpha * self.q[c]
         self.res[c] = r
-        self.mg.r[c] = r
+        self.mg.r[c] = ti.cast(r, self.real)
         return r * r
 
     @ti.func
@@ -172,59 +195,164 @@ class PoissonSolver:
             v += beta * self.p[c]
         self.p[c] = v
 
-    @ti.func
-    def _extract_cell(self, I, c, g, src: ti.template(), unused_b: ti.template(), q):
-        self.u[I] = src[c]
-
-    # -- kernels ------------------------------------------------------------------------------
+    # -- kernels (level 0) --------------------------------------------------------------------
 
     @ti.kernel
-    def _load(self, g: GEOM, w: ti.types.vector(3, ti.f64)) -> ti.f64:
-        return sum_cells(g, self.dim, self._load_cell, None, None, w)
+    def _residual(self, out: ti.template(), to_mg: ti.template()) -> ti.f64:
+        return sum_cells(self.mg.geoms[0], self.dim, self._residual_cell, out, to_mg, 0)
 
     @ti.kernel
-    def _residual(self, g: GEOM, out: ti.template(), to_mg: ti.template()) -> ti.f64:
-        return sum_cells(g, self.dim, self._residual_cell, out, to_mg, 0)
+    def _jacobi(self, omega: ti.f64) -> ti.types.vector(JACOBI_BATCH, ti.f64):
+        # sweeps x -> p -> x ...; returns the residual norms^2 of the iterates swept from
+        g = self.mg.geoms[0]
+        out = ti.Vector([0.0] * JACOBI_BATCH, dt=ti.f64)
+        for t in ti.static(range(JACOBI_BATCH)):
+            src, dst = ti.static((self.x, self.p) if t % 2 == 0 else (self.p, self.x))
+            out[t] = sum_cells(g, self.dim, self._jacobi_cell, src, dst, omega)
+        return out
 
     @ti.kernel
-    def _jacobi(self, g: GEOM, src: ti.template(), dst: ti.template(), omega: ti.f64) -> ti.f64:
-        return sum_cells(g, self.dim, self._jacobi_cell, src, dst, omega)
+    def _sor(self, color: ti.template(), omega: ti.f64):
+        for_cells(self.mg.geoms[0], color, self.dim, self._sor_cell, None, None, omega)
 
     @ti.kernel
-    def _sor(self, g: GEOM, color: ti.template(), omega: ti.f64):
-        for_cells(g, color, self.dim, self._sor_cell, None, None, omega)
+    def _sum_sink(self) -> ti.f64:
+        return sum_cells(self.mg.geoms[0], self.dim, self._sink_cell, None, None, 0)
 
     @ti.kernel
-    def _correct(self, g: GEOM):
-        for_cells(g, -1, self.dim, self._correct_cell, None, None, 0)
+    def _sum_diag(self) -> ti.f64:
+        return sum_cells(self.mg.geoms[0], self.dim, self._diag_cell, None, None, 0)
 
     @ti.kernel
-    def _matvec(self, g: GEOM) -> ti.f64:
-        return sum_cells(g, self.dim, self._matvec_cell, None, None, 0)
+    def _correct(self):
+        for_cells(self.mg.geoms[0], -1, self.dim, self._correct_cell, None, None, 0)
 
     @ti.kernel
-    def _cg_update(self, g: GEOM, alpha: ti.f64) -> ti.f64:
-        return sum_cells(g, self.dim, self._cg_update_cell, None, None, alpha)
+    def _matvec(self) -> ti.f64:
+        return sum_cells(self.mg.geoms[0], self.dim, self._matvec_cell, None, None, 0)
 
     @ti.kernel
-    def _dot(self, g: GEOM) -> ti.f64:
-        return sum_cells(g, self.dim, self._dot_cell, None, None, 0)
+    def _cg_update(self, alpha: ti.f64) -> ti.f64:
+        return sum_cells(self.mg.geoms[0], self.dim, self._cg_update_cell, None, None, alpha)
 
     @ti.kernel
-    def _direction(self, g: GEOM, beta: ti.f64):
-        for_cells(g, -1, self.dim, self._direction_cell, None, None, beta)
+    def _dot(self) -> ti.f64:
+        return sum_cells(self.mg.geoms[0], self.dim, self._dot_cell, None, None, 0)
 
     @ti.kernel
-    def _extract(self, g: GEOM, src: ti.template()):
-        for_cells(g, -1, self.dim, self._extract_cell, src, None, 0)
+    def _direction(self, beta: ti.f64):
+        for_cells(self.mg.geoms[0], -1, self.dim, self._direction_cell, None, None, beta)
 
-    # -- host ---------------------------------------------------------------------------------
+    # -- solvers (host loops over iterations) -------------------------------------------------
+
+    def _record(self, history: list, rel: float, method: str) -> None:
+        history.append(rel)
+        if not math.isfinite(rel) or rel > DIVERGED * max(history[0], 1.0):
+            raise SolverError(f"{method} diverged: relative residual {rel:.3e} after "
+                              f"{len(history) - 1} iterations", history)
+
+    def _relres(self, bnorm: float, out, to_mg: bool = False) -> float:
+        return math.sqrt(self._residual(out, to_mg)) / bnorm
+
+    def run_jacobi(self, bnorm, tol, max_iter, history, omega):
+        while True:  # batches of JACOBI_BATCH iterations, then the last iterate's own residual
+            for sq in self._jacobi(omega):
+                self._record(history, math.sqrt(sq) / bnorm, "jacobi")
+            if min(history) <= tol or len(history) > max_iter:
+                break
+        self._record(history, self._relres(bnorm, self.q), "jacobi")
+
+    def sor_omega_estimate(self, shape) -> float:
+        """Young's optimal SOR weight 2 / (1 + sqrt(1 - rho^2)) for the loaded operator, from an
+        estimate of the Jacobi spectral radius rho. With a few Dirichlet cells the slowest mode
+        is almost constant and rho >= 1 - (1' A 1) / (1' D 1) = 1 - sum(sink) / sum(diag) (a
+        Rayleigh quotient); with large Dirichlet sets it is the lowest Fourier mode, rho ~
+        cos(pi / n_max). The larger is taken."""
+        rho = max(1.0 - self._sum_sink() / self._sum_diag(), math.cos(math.pi / max(shape)))
+        return 2.0 / (1.0 + math.sqrt(max(1.0 - rho * rho, 0.0)))
+
+    def run_sor(self, bnorm, tol, max_iter, history, omega):
+        self._record(history, self._relres(bnorm, self.q), "sor")
+        while history[-1] > tol and len(history) <= max_iter:
+            self._sor(0, omega)
+            self._sor(1, omega)
+            self._record(history, self._relres(bnorm, self.q), "sor")
+
+    def run_mg(self, bnorm, tol, max_iter, history):
+        self.mg.setup()
+        self._record(history, self._relres(bnorm, self.q, True), "mg")
+        while history[-1] > tol and len(history) <= max_iter:
+            self.mg.cycle()
+            self._correct()
+            self._record(history, self._relres(bnorm, self.q, True), "mg")
+
+    def run_mgpcg(self, bnorm, tol, max_iter, history):
+        self.mg.setup()
+        self._record(history, self._relres(bnorm, self.res, True), "mgpcg")
+        if history[-1] > tol:
+            self.mg.cycle()
+            rz = self._dot()
+            self._direction(0.0)
+            while True:
+                pq = self._matvec()
+                if not (pq > 0 and rz > 0):
+                    raise SolverError(f"mgpcg breakdown: p.Ap = {pq:.3e}, r.z = {rz:.3e}", history)
+                self._record(history, math.sqrt(self._cg_update(rz / pq)) / bnorm, "mgpcg")
+                if history[-1] <= tol or len(history) > max_iter:
+                    break
+                self.mg.cycle()
+                rz_new = self._dot()
+                self._direction(rz_new / rz)
+                rz = rz_new
+        # CG's recursive residual drifts from the true one: report the true one
+        return self._relres(bnorm, self.q)
+
+
+_WORKSPACES: dict = {}
+
+
+def _workspace(dim: int, cells: int) -> _Workspace:
+    """The process's workspace for ``dim``, replaced by a larger one (at least twice the size) when
+    a grid needs more than ``cells`` padded cells."""
+    ws = _WORKSPACES.get(dim)
+    if ws is None or ws.capacity < cells:
+        capacity = max(cells, MIN_CAPACITY, 2 * ws.capacity if ws is not None else 0)
+        if ws is not None:
+            ws.destroy()
+        ws = _WORKSPACES[dim] = _Workspace(dim, capacity)
+    return ws
+
+
+@ti.data_oriented
+class PoissonSolver:
+    """Solves ``-div(kappa grad u) = 0`` on ``grid`` with Dirichlet cells.
+
+    Tunables (attributes): ``jacobi_omega`` (1: optimal for this two-colourable stencil),
+    ``sor_omega`` (None: ``_Workspace.sor_omega_estimate``), and for multigrid ``mg_nu`` (smoothing
+    sweeps before and after each coarse correction, 2), ``mg_gamma`` (1: V-cycle, 2: W-cycle, the
+    default), ``mg_omega`` (smoother relaxation, 1) and ``coarse_sweeps`` (40).
+    """
+
+    def __init__(self, grid: Grid) -> None:
+        runtime.ensure()
+        self.grid = grid
+        self.levels = layouts(grid)
+        self.cells = self.levels[-1].offset + self.levels[-1].size
+        h = np.asarray(grid.spacing, float)[: grid.ndim]
+        # flux-form face weight area / distance per axis, scaled by h_min^2 / volume (any constant
+        # scale leaves the solution and the relative residual unchanged)
+        w = (h.min() / h) ** 2
+        self._weights = ti.Vector(list(w) + [0.0] * (3 - grid.ndim), dt=ti.f64)
+        self.jacobi_omega = 1.0
+        self.sor_omega = None
+        self.mg_nu, self.mg_gamma, self.mg_omega, self.coarse_sweeps = 2, 2, 1.0, 40
 
     def solve(self, kappa: np.ndarray, dirichlet: np.ndarray, method: str = "mgpcg", tol: float = 1e-6,
               max_iter: int | None = None, x0: np.ndarray | None = None) -> SolveResult:
         """kappa: float (nx, ny, nz) > 0 cell permeability; dirichlet: int8 (nx, ny, nz), 0 unknown,
         1 u = 1 (start ball), 2 u = 0 (goal ball); x0: optional float (nx, ny, nz) initial guess
-        (its Dirichlet cells are ignored)."""
+        (its Dirichlet cells are ignored). max_iter: default 100 for mg and mgpcg, 100 n_max + 1000
+        for sor, 20 n_max^2 + 2000 for jacobi."""
         d = np.asarray(dirichlet)
         if d.shape != self.grid.shape or d.dtype.kind not in "iu":
             raise ValueError(f"dirichlet: expected an integer array of shape {self.grid.shape}, "
@@ -235,8 +363,8 @@ class PoissonSolver:
 
     def solve_fixed(self, kappa: np.ndarray, fixed: np.ndarray, values: np.ndarray, method: str = "mgpcg",
                     tol: float = 1e-6, max_iter: int | None = None, x0: np.ndarray | None = None) -> SolveResult:
-        """Like ``solve`` with general Dirichlet data: fixed bool (nx, ny, nz) marks the Dirichlet
-        cells, values float (nx, ny, nz) gives u there (ignored elsewhere)."""
+        """``solve`` with general Dirichlet data: fixed, bool (nx, ny, nz), marks the Dirichlet
+        cells; values, float (nx, ny, nz), gives u there (ignored elsewhere)."""
         runtime.ensure()
         t0 = time.perf_counter()
         shape = self.grid.shape
@@ -246,97 +374,66 @@ class PoissonSolver:
             raise ValueError(f"method {method!r}: expected one of {', '.join(METHODS)}")
         if not tol > 0:
             raise ValueError(f"tol: expected > 0, got {tol}")
-        for name, arr in (("kappa", kappa), ("fixed", fixed), ("values", np.asarray(values))) + (
-                (("x0", np.asarray(x0)),) if x0 is not None else ()):
+        arrays = {"kappa": kappa, "fixed": fixed, "values": np.asarray(values)}
+        if x0 is not None:
+            arrays["x0"] = np.asarray(x0)
+        for name, arr in arrays.items():
             if arr.shape != shape:
                 raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
         if kappa.dtype.kind != "f" or not np.isfinite(kappa).all() or kappa.min() <= 0:
             raise ValueError("kappa: expected finite floats > 0")
         if not fixed.any():
             raise ValueError("no Dirichlet cells: the pure Neumann problem has no unique solution")
-        guess = 0.0 if x0 is None else np.asarray(x0, np.float64)
-        start = np.where(fixed, np.asarray(values, np.float64), guess)
+        start = np.where(fixed, np.asarray(values, np.float64), 0.0 if x0 is None else np.asarray(x0, np.float64))
         if not np.isfinite(start).all():
             raise ValueError("values and x0 must be finite")
-        self.kappa.from_numpy(np.ascontiguousarray(kappa, dtype=runtime.np_real()))
-        self._fixed.from_numpy(fixed.astype(np.int8))
-        self.u.from_numpy(start)
-        bnorm = math.sqrt(self._load(self.geom, self._weights))
-        if bnorm == 0.0:  # all Dirichlet neighbours are 0: so is every free cell
+        kappa64 = np.ascontiguousarray(kappa, dtype=np.float64)
+
+        ws = _workspace(self.grid.ndim, self.cells)
+        ws.bind(self.levels)
+        mg = ws.mg
+        mg.nu, mg.gamma, mg.omega, mg.coarse_sweeps = self.mg_nu, self.mg_gamma, self.mg_omega, self.coarse_sweeps
+        bnorm = math.sqrt(ws._load(kappa64, fixed.astype(np.int8), start, self._weights))
+        if bnorm == 0.0:  # every Dirichlet neighbour is 0: so is every free cell
             u = np.where(fixed, start, 0.0)
-            self.u.from_numpy(u)
             return SolveResult(u, method, 0, 0.0, (0.0,), time.perf_counter() - t0)
         if max_iter is None:
             n = max(shape)
             max_iter = {"mgpcg": 100, "mg": 100, "sor": 100 * n + 1000, "jacobi": 20 * n * n + 2000}[method]
-        run = {"mgpcg": self._run_mgpcg, "mg": self._run_mg, "sor": self._run_sor,
-               "jacobi": self._run_jacobi}[method]
         history: list[float] = []
-        field = run(bnorm, tol, int(max_iter), history)
-        # every history entry but mgpcg's is the true residual of the iterate it reports on
-        relres = history[-1]
         if method == "mgpcg":
-            relres = math.sqrt(self._residual(self.geom, self.q, False)) / bnorm
-        self._extract(self.geom, field)
-        u = self.u.to_numpy()
+            relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history)
+        else:
+            if method == "mg":
+                ws.run_mg(bnorm, tol, int(max_iter), history)
+            elif method == "sor":
+                omega = self.sor_omega if self.sor_omega is not None else ws.sor_omega_estimate(shape)
+                ws.run_sor(bnorm, tol, int(max_iter), history, omega)
+            else:
+                ws.run_jacobi(bnorm, tol, int(max_iter), history, self.jacobi_omega)
+            relres = history[-1]  # these histories hold true residuals of the iterates
+        u = np.empty(shape, np.float64)
+        ws._extract(u)
         return SolveResult(u, method, len(history) - 1, relres, tuple(history), time.perf_counter() - t0)
 
-    def _record(self, history: list, rel: float, method: str) -> None:
-        history.append(rel)
-        if not math.isfinite(rel) or rel > DIVERGED * max(history[0], 1.0):
-            raise SolverError(f"{method} diverged: relative residual {rel:.3e} after "
-                              f"{len(history) - 1} iterations", history)
+    # -- for benchmarks -----------------------------------------------------------------------
 
-    def _run_jacobi(self, bnorm, tol, max_iter, history):
-        src, dst = self.x, self.p
-        while True:  # each call returns the residual of src and writes the next iterate to dst
-            self._record(history, math.sqrt(self._jacobi(self.geom, src, dst, self.jacobi_omega)) / bnorm, "jacobi")
-            if history[-1] <= tol or len(history) > max_iter:
-                return src
-            src, dst = dst, src
+    def smoother_sweep(self) -> None:
+        """One red-black smoothing sweep of the finest level on the problem last loaded for this
+        grid (benchmarks time it; see ``smoother_bytes``)."""
+        ws = _workspace(self.grid.ndim, self.cells)
+        if ws.mg.levels != self.levels:
+            raise RuntimeError("solve a problem on this grid first")
+        ws.mg.sweep(0)
 
-    def _run_sor(self, bnorm, tol, max_iter, history):
-        omega = self.sor_omega
-        if omega is None:
-            omega = 2.0 / (1.0 + math.sin(math.pi / max(self.grid.shape)))
-        self._record(history, math.sqrt(self._residual(self.geom, self.q, False)) / bnorm, "sor")
-        while history[-1] > tol and len(history) <= max_iter:
-            self._sor(self.geom, 0, omega)
-            self._sor(self.geom, 1, omega)
-            self._record(history, math.sqrt(self._residual(self.geom, self.q, False)) / bnorm, "sor")
-        return self.x
-
-    def _run_mg(self, bnorm, tol, max_iter, history):
-        self.mg.setup()
-        self._record(history, math.sqrt(self._residual(self.geom, self.mg.r, False)) / bnorm, "mg")
-        while history[-1] > tol and len(history) <= max_iter:
-            self.mg.vcycle()
-            self._correct(self.geom)
-            self._record(history, math.sqrt(self._residual(self.geom, self.mg.r, False)) / bnorm, "mg")
-        return self.x
-
-    def _run_mgpcg(self, bnorm, tol, max_iter, history):
-        self.mg.setup()
-        self._record(history, math.sqrt(self._residual(self.geom, self.res, True)) / bnorm, "mgpcg")
-        if history[-1] <= tol:
-            return self.x
-        self.mg.vcycle()
-        rz = self._dot(self.geom)
-        self._direction(self.geom, 0.0)
-        while True:
-            pq = self._matvec(self.geom)
-            if not (pq > 0 and rz > 0):
-                raise SolverError(f"mgpcg breakdown: p.Ap = {pq:.3e}, r.z = {rz:.3e}", history)
-            self._record(history, math.sqrt(self._cg_update(self.geom, rz / pq)) / bnorm, "mgpcg")
-            if history[-1] <= tol or len(history) > max_iter:
-                return self.x
-            self.mg.vcycle()
-            rz_new = self._dot(self.geom)
-            self._direction(self.geom, rz_new / rz)
-            rz = rz_new
+    @property
+    def smoother_bytes(self) -> int:
+        """Bytes a finest-level sweep reads and writes at least."""
+        return _workspace(self.grid.ndim, self.cells).mg.bytes_per_sweep(0)
 
 
 @functools.lru_cache(maxsize=None)
 def solver_for(grid: Grid) -> PoissonSolver:
-    """The process's solver for ``grid`` (fields allocated on first use, kept for the process)."""
+    """The process's solver for ``grid`` (grids are hashable; solvers are light, the fields live
+    in the shared workspace)."""
     return PoissonSolver(grid)

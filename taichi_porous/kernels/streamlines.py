@@ -1,20 +1,21 @@
-"""Darcy velocity of a solved potential, and RK4 streamlines of many seeds at once.
+"""Darcy velocity of a solved potential, and RK4 streamlines of many seeds at once (DESIGN section 4).
 
 Velocity. ``v = -kappa grad u`` is first formed on the cell faces, with the harmonic mean of the two
-cells' permeabilities (the same face coefficient as the Poisson operator, so the discrete flux
-balance of every free cell is the solver's residual) and zero flux through the walls; each cell
-centre then gets the mean of its two faces per axis. Units: ``u`` is dimensionless, ``kappa`` is
-relative permeability, so ``v`` is in 1/m; only its direction matters to the tracer.
+cells' permeabilities and per-axis spacing (the Poisson operator's face coefficient, so the net
+outflow of every free cell is the solver's residual) and zero flux through the walls; each cell
+centre then gets the mean of its two faces per axis. ``u`` is dimensionless and ``kappa`` relative,
+so ``v`` is in 1/m; only its direction matters to the tracer.
 
-Sampling. Trilinear (bilinear when planar) in the cell-centred velocity, clamped to the outermost
-cell centres; in the half cell between the outermost centre and a wall the wall-normal component
-falls linearly to zero, because the wall flux is exactly zero and a clamped value would carry
-streamlines through the wall.
+Sampling. Trilinear (bilinear when planar) in the cell-centred velocity, extended by one ghost node
+beyond each wall that mirrors the wall cell with its wall-normal component negated: the normal
+velocity falls linearly to exactly zero on the wall (no flux), the tangential one is clamped. With a
+plain clamp a wall cell's half-flux would carry streamlines through the wall.
 
-Tracing. One Taichi thread per seed integrates the unit direction field ``dx/ds = v / |v|`` with
-classic RK4 at a fixed arc step until it stops (status constants below). Kernels take ndarrays
-with runtime shapes and the grid as arguments, so they compile once per process (per 2D/3D), not
-once per grid; buffers are allocated once per grid and per seed capacity and reused.
+Tracing. ``dx/ds = v / |v|`` by classic RK4 at a fixed arc step, from every seed until it stops
+(status constants below). On a GPU one Taichi thread traces one seed; on a CPU a thread advances
+four seeds in lockstep, because one RK4 step is a chain of four dependent samples whose latency a
+single seed cannot hide. Kernels take ndarrays and the grid as arguments, so they compile once per
+process (2D and 3D), not once per grid; buffers are allocated once per tracer and reused.
 """
 
 import functools
@@ -138,8 +139,8 @@ def face_fluxes(grid: Grid, kappa: np.ndarray, u: np.ndarray):
 # grid padded by one ghost cell per side (not in z when planar). A ghost mirrors its wall cell with
 # the wall-normal component negated, so linear interpolation makes the normal velocity vanish exactly
 # on the wall (the wall flux is zero) and holds the tangential one constant (clamping). One base
-# index per sample, constant corner offsets and aligned 4-wide loads make this about twice as fast
-# as indexing an (nx, ny, nz, 3) array with edge tests.
+# index per sample with constant corner offsets (no per-corner index arithmetic, no edge tests)
+# measured about twice as fast as indexing an (nx, ny, nz, 3) array.
 _I3 = ti.types.vector(3, ti.i32)
 
 
@@ -414,22 +415,17 @@ class StreamlineTracer:
         self._lanes, self._chunk = (_LANES_CPU, _CHUNK_CPU) if cpu else (1, 1)
 
     def _reserve(self, m: int) -> None:
-        if m <= self._capacity:
-            return
-        cap = max(m, 2 * self._capacity, 64)
-        real = runtime.real_dtype()
-        self._seeds = ti.ndarray(real, (cap, 3))
-        self._points = ti.ndarray(real, (cap, self.max_points, 3))
-        self._count = ti.ndarray(ti.i32, cap)
-        self._length = ti.ndarray(real, cap)
-        self._status = ti.ndarray(ti.i8, cap)
-        self._steps = ti.ndarray(ti.i32, cap)
-        self._capacity = cap
+        """Grow the point buffer (the only per-seed buffer kept on the device) to m seeds."""
+        if m > self._capacity:
+            self._capacity = max(m, 2 * self._capacity, 64)
+            self._points = ti.ndarray(runtime.real_dtype(), (self._capacity, self.max_points, 3))
 
     def _load_velocity(self, velocity: np.ndarray) -> float:
         """Upload (nx, ny, nz, 3) velocity; returns its max |v|."""
-        return _pack_kernel(_check("velocity", velocity, (*self.grid.shape, 3), runtime.np_real()), self.grid.planar,
-                     self._vel)
+        v = _check("velocity", velocity, (*self.grid.shape, 3), runtime.np_real())
+        if not np.isfinite(v).all():  # a NaN position would index outside the arrays
+            raise ValueError("velocity: expected finite values")
+        return _pack_kernel(v, self.grid.planar, self._vel)
 
     def sample(self, velocity: np.ndarray, points) -> np.ndarray:
         """Velocity (nx, ny, nz, 3) sampled at points (K, 3) (m) -> (K, 3), as the tracer sees it."""
@@ -483,21 +479,19 @@ class StreamlineTracer:
         self._solid.from_numpy(np.ascontiguousarray(solid, dtype=np.uint8).reshape(-1))
         m = len(seeds)
         self._reserve(max(m, 1))
-        buf = np.zeros((self._capacity, 3), real)
-        buf[:m] = seeds
-        self._seeds.from_numpy(buf)
-        _trace_kernel(self._vel, self._pad, self._solid, self._n, self._lo, self._h, self._seeds, m,
-                      self._chunk, ti.Vector(goal),
-                      float(goal_radius) ** 2, float(step), float(max_length), v_floor, grid.planar,
-                      self._lanes, self._points, self._count, self._length, self._status, self._steps)
-        count = self._count.to_numpy()[:m].astype(np.int32)
-        width = int(count.max()) if m else 0
-        points = np.empty((m, width, 3), np.float32)
-        if m and width:
-            _gather_kernel(self._points, self._count, points)
-        return Streamlines(points, count, self._length.to_numpy()[:m].astype(np.float32),
-                           self._status.to_numpy()[:m].astype(np.int8),
-                           self._steps.to_numpy()[:m].astype(np.int32))
+        count = np.zeros(m, np.int32)
+        length = np.zeros(m, np.float32)
+        status = np.zeros(m, np.int8)
+        steps = np.zeros(m, np.int32)
+        if m:
+            _trace_kernel(self._vel, self._pad, self._solid, self._n, self._lo, self._h,
+                          np.ascontiguousarray(seeds), m, self._chunk, ti.Vector(goal),
+                          float(goal_radius) ** 2, float(step), float(max_length), v_floor, grid.planar,
+                          self._lanes, self._points, count, length, status, steps)
+        points = np.empty((m, int(count.max(initial=0)), 3), np.float32)
+        if points.size:
+            _gather_kernel(self._points, count, points)
+        return Streamlines(points, count, length, status, steps)
 
 
 @functools.lru_cache(maxsize=8)

@@ -115,6 +115,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     pieces = {a.id: [(0.0, choices[a.id].arrival_time, choices[a.id])] for a in agents}
     for a in agents:
         states[a.id].arrived, states[a.id].arrived_at = True, choices[a.id].arrival_time
+        states[a.id].position = ctx.planar_point(choices[a.id].vertices[-1])
     result = assemble(ctx, "centralized", pieces, states, failures)
     result.plan.metrics["conflicts_per_sweep"] = history
     return result

@@ -1,30 +1,36 @@
-"""Globally optimal MILP baseline (scipy.optimize.milp / HiGHS) for small teams (paper section 6.1.1).
+"""MILP baseline (scipy.optimize.milp / HiGHS) for small teams: the reference of paper section 6.1.1.
 
-The reference of the paper's Table 1: normalized cost of a planner = its total length / this one's.
+Table 1's normalized cost of a planner is its total length / this planner's on the same scenario.
 
-Model. Decision times tau_0 < ... < tau_K lie on the scenario's time base (a regular stride plus every
-agent's start and deadline sample); motion is linear between them, so the plan sampled on the time
-base is exactly the model's trajectory. Agent i has positions p_i(k) (planar: R^2, else R^3), fixed
-at its start up to its start step and at its goal from its deadline step on; d_i(k) = p_i(k+1) - p_i(k).
+Model. Decision times tau_0 < ... < tau_K lie on the scenario's time base (a regular stride plus
+every agent's start and deadline sample) and motion is linear between them, so the plan sampled on
+the time base *is* the model's trajectory. Agent i has positions p_i(k) (planar: R^2, else R^3),
+at its start up to its start step and at its goal from its deadline step on (held there, or gone
+with ``after_arrival = "remove"``); d_i(k) = p_i(k+1) - p_i(k).
 
-* polygon norm |d|_M of a regular M-gon (M = polygon_sides, a power of two), in the lifted form of
-  Ben-Tal and Nemirovski (O(log M) rows): cos(pi/M) |d| <= |d|_M <= |d|; 3D nests it on
-  (|d_xy|_M, d_z), factor cos^2. Speed |d|_M <= v_max dt cos(pi/M) (so the true speed <= v_max);
-  climb_max bounds |d_z| exactly. Objective sum_ik l_i(k) with l >= |d|_M: the true length of the
-  result exceeds the objective by at most 1/cos(pi/M) (5e-6 at the default M = 1024).
-* disjunctions: separation of every pair and avoidance of every obstacle are "some face f holds at
-  both ends of the interval", n_f . r(tau_k) >= b_f and n_f . r(tau_k+1) >= b_f with r = p_i - p_j
-  (or p_i). r is linear in t on the interval, so the face holds in continuous time, and each face
-  of a polygon circumscribing the separation disc (or the dilated obstacle) keeps the true distance.
-  One binary per face and interval (big-M from reachable sets); no margin argument is needed.
+* Norm: |d|_M of the regular M-gon (M a power of two) in the lifted form of Ben-Tal and Nemirovski
+  (O(log M) rows and columns): cos(pi/M) |d| <= |d|_M <= |d|; 3D nests it on (|d_xy|_M, d_z).
+* Speed: |d|_M <= v_max dt c, c chosen so that the true speed stays <= v_max (below, ``cap``);
+  climb_max bounds |d_z| exactly. v_min and the turn rate are not modelled (non-convex).
+* Objective: sum of l_i(k) >= |d_i(k)|_M (a lower bound of the true length).
+* Disjunctions: every pair's separation and every agent's obstacle avoidance is "some face f holds
+  at both ends of the interval": n_f . r(tau_k) >= b_f and n_f . r(tau_k+1) >= b_f, r = p_i - p_j
+  (or p_i). r is linear in t on the interval, so the face holds in continuous time; the faces are
+  those of a polygon circumscribing the separation disc (or the dilated obstacle), so the true
+  distance holds too. One binary per face and interval, big-M from reachable sets: no margin
+  argument about what happens between decision times is needed.
 
-Solution. Lazy constraint generation: solve without the disjunctions, add those the solution
-violates (with their neighbouring intervals), repeat; each round is a relaxation, so its dual bound
-is a valid lower bound and the first conflict-free solution is the model's optimum (within the gap).
-The incumbent's faces are then fixed and the LP re-solved (no big-M: constraints hold to LP tolerance).
+Solution. Lazy constraint generation: solve without disjunctions, add those the solution violates
+(with their neighbouring intervals), repeat. Every round is a relaxation of the full model, so its
+dual bound is a valid lower bound and a conflict-free solution is the model's optimum within the
+gap; scouting rounds use a loose gap, the complete set is then solved at ``mip_rel_gap``. The MILP
+uses a coarse norm (``polygon_sides``); the incumbent's faces are then fixed and the LP re-solved
+with a 1024-gon (``_POLISH_SIDES``), which leaves no big-M slack and a length within 5e-6 of
+Euclidean for that homotopy class. ``lower_bound`` is valid for the model whose speed limit is
+v_max cos(pi/M) cos(pi/1024) (per nesting level in 3D) and whose separation is polygonal.
 
-Not modelled: turn rate and v_min (non-convex); events; mesh and grid-map obstacles. Cylinders and
-spheres are replaced by circumscribing polytopes (conservative).
+Obstacles: boxes exactly (dilated by the clearance), cylinders and spheres through circumscribing
+polytopes (conservative); mesh and grid-map obstacles and events are reported as failures.
 """
 from __future__ import annotations
 
@@ -41,23 +47,25 @@ from ..io.plan import AgentPlan, Plan
 from ..scenario import Box, Cylinder, Scenario, Sphere
 from .result import PlanResult, time_base
 
-_WINDOW = 1  # a violated disjunction enters the model with this many neighbouring intervals each side
-_SCOUT_GAP = 1e-2  # relative MIP gap of the scouting rounds
 NOTE = "point-mass model: no turn-rate or v_min constraint"
 _KEYS = ("time_limit", "steps", "polygon_sides", "separation_sides", "obstacle_sides", "mip_rel_gap", "lazy")
+_POLISH_SIDES = 1024
+_WINDOW = 1  # a violated disjunction enters the model with this many neighbouring intervals each side
+_SCOUT_GAP = 1e-2  # relative MIP gap of the scouting rounds
 
 
 def plan(scenario: Scenario, options=None, progress=None, *, time_limit: float = 60.0, steps: int | None = None,
-         polygon_sides: int = 1024, separation_sides: int = 4, obstacle_sides: int = 8, mip_rel_gap: float = 1e-4,
+         polygon_sides: int = 32, separation_sides: int = 4, obstacle_sides: int = 8, mip_rel_gap: float = 1e-4,
          lazy: bool = True) -> PlanResult:
-    """Minimum total path length plan of all agents; metrics["milp"] reports the solve.
+    """Minimum total path length plan of all agents; ``metrics["milp"]`` reports the solve.
 
-    ``options``: the planners' common argument; a mapping may override any keyword below, anything
-    else (e.g. the PDE planners' PlannerOptions) is ignored. ``time_limit`` (s) bounds the whole MILP
-    phase; ``steps``: regular decision intervals over the horizon (default 24); ``polygon_sides``
-    (power of two): regular polygon of the speed / length norm, lifted (O(log sides) rows); ``separation_sides`` (even, planar; 3D uses the 6 axis
-    faces) and ``obstacle_sides`` (cylinders, sphere slices): circumscribing polygons;
-    ``mip_rel_gap``: HiGHS relative gap; ``lazy``: constraint generation (else all at once).
+    ``options``: the planners' common argument; a mapping may override any keyword below; anything
+    else (e.g. the PDE planners' PlannerOptions) is ignored. ``time_limit`` (s) bounds the MILP
+    rounds; ``steps``: regular decision intervals over the horizon (default 12); ``polygon_sides``:
+    the MILP's norm polygon (power of two >= 8); ``separation_sides`` (even, planar; 3D uses the 6
+    axis faces) and ``obstacle_sides`` (cylinders, sphere slices): circumscribing polygons;
+    ``mip_rel_gap``: the final rounds' relative gap; ``lazy``: constraint generation (else all
+    disjunctions at once).
     """
     kw = dict(time_limit=time_limit, steps=steps, polygon_sides=polygon_sides, separation_sides=separation_sides,
               obstacle_sides=obstacle_sides, mip_rel_gap=mip_rel_gap, lazy=lazy)
@@ -67,39 +75,38 @@ def plan(scenario: Scenario, options=None, progress=None, *, time_limit: float =
             raise ValueError(f"unknown MILP options {sorted(unknown)}; known: {', '.join(_KEYS)}")
         kw.update(options)
     m = kw["polygon_sides"]
-    if m < 8 or m & (m - 1):
-        raise ValueError("polygon_sides must be a power of two, at least 8")
+    if m < 8 or m & (m - 1) or m > _POLISH_SIDES:
+        raise ValueError(f"polygon_sides must be a power of two in [8, {_POLISH_SIDES}]")
     if kw["separation_sides"] < 4 or kw["separation_sides"] % 2 or kw["obstacle_sides"] < 4:
         raise ValueError("separation_sides must be even >= 4 and obstacle_sides >= 4")
     say = progress or (lambda msg: None)
     t_start = time.perf_counter()
     phases: dict[str, float] = {}
     fine = time_base(scenario.horizon, scenario.time_step)
-    failures = _unsupported(scenario)
     info = {"status": "infeasible", "gap": None, "objective": None, "lower_bound": None, "seconds": 0.0,
             "binaries": 0, "decision_steps": 0, "rounds": 0, "note": NOTE,
             "separation_model": (f"{kw['separation_sides']}-gon" if scenario.planar else "cube") +
-            f" circumscribing the {scenario.separation:g} m disc, per decision interval"}
+            f" circumscribing the {scenario.separation:g} m disc, face held over each decision interval"}
     P = tl = None
+    failures = _unsupported(scenario)
     if not failures:
         t0 = time.perf_counter()
-        model = _Model(scenario, fine, kw)
-        tl = model.tl
+        tl = _Timeline.build(scenario, fine, kw["steps"] or 12)
+        model = _Model(scenario, tl, kw)
         info["decision_steps"] = len(tl.tau) - 1
         failures = model.failures
         phases["model"] = time.perf_counter() - t0
         if not failures:
             P, failures = _solve(model, kw, info, phases, say)
-    result = _result(scenario, fine, tl, P, failures, info, phases, t_start)
-    return result
+    return _result(scenario, fine, tl, P, failures, info, phases, t_start)
 
 
-# ---------------------------------------------------------------- decision times and variables
+# ---------------------------------------------------------------- decision times, columns, rows
 
 
 @dataclass(frozen=True)
 class _Timeline:
-    index: np.ndarray  # (K+1,) fine-sample index of each decision time
+    index: np.ndarray  # (K+1,) time-base sample index of each decision time
     tau: np.ndarray  # (K+1,) decision times (s)
     first: np.ndarray  # (N,) decision step of each agent's start: at its start up to it
     last: np.ndarray  # (N,) decision step of its deadline: at its goal from it
@@ -117,31 +124,30 @@ class _Timeline:
         return _Timeline(idx, fine[idx], first, last, end)
 
 
+FREE, FROZEN, IGNORED = 0, 1, 2  # an agent's role in a model: planned, a fixed trajectory, absent
+
+
 class _Layout:
-    """Continuous columns: free positions, length l_i(k), then auxiliaries (``alloc``).
+    """Base columns: free positions, then one length l_i(k) per moving interval of a free agent.
 
-    p_i(k)[a] = x[col[i, k, a]] where col >= 0, else const[i, k, a] (start or goal)."""
+    p_i(k)[a] = x[col[i, k, a]] where col >= 0, else const[i, k, a] (start, goal, or the frozen
+    trajectory (N, K+1, dim) of a FROZEN agent)."""
 
-    def __init__(self, starts: np.ndarray, goals: np.ndarray, tl: _Timeline):
+    def __init__(self, starts: np.ndarray, goals: np.ndarray, tl: _Timeline, role: np.ndarray, frozen=None):
         n_agents, dim, steps = len(starts), starts.shape[1], len(tl.tau)
         k = np.arange(steps)
-        free = (k > tl.first[:, None]) & (k < tl.last[:, None])  # (N, K+1)
+        planned = (role == FREE)[:, None]
+        free = (k > tl.first[:, None]) & (k < tl.last[:, None]) & planned  # (N, K+1)
         self.col = np.full((n_agents, steps, dim), -1)
         self.col[free] = np.arange(free.sum() * dim).reshape(-1, dim)
         self.const = np.where((k <= tl.first[:, None])[..., None], starts[:, None], goals[:, None])
+        if frozen is not None:
+            self.const[role == FROZEN] = frozen[role == FROZEN]
         self.const[free] = 0.0
-        self.moving = (k[:-1] >= tl.first[:, None]) & (k[:-1] < tl.last[:, None])  # (N, K) intervals
-        n = free.sum() * dim
-        self.n_pos = n
+        self.moving = (k[:-1] >= tl.first[:, None]) & (k[:-1] < tl.last[:, None]) & planned  # (N, K)
         self.lcol = np.full(self.moving.shape, -1)
-        self.lcol[self.moving] = n + np.arange(self.moving.sum())
-        self.n_cont = n + self.moving.sum()
-
-    def alloc(self, shape) -> np.ndarray:
-        """New continuous columns (auxiliary variables) of the given shape."""
-        cols = self.n_cont + np.arange(int(np.prod(shape))).reshape(shape)
-        self.n_cont += cols.size
-        return cols
+        self.lcol[self.moving] = free.sum() * dim + np.arange(self.moving.sum())
+        self.n_base = free.sum() * dim + self.moving.sum()
 
     def terms(self, i, k, normals, sign=1.0):
         """Terms of sign * normals . p_i(k) for R rows: cols (R, dim), coefs (R, dim), const (R,)."""
@@ -154,12 +160,14 @@ class _Layout:
 
 
 def _var(cols, coef):
+    """Terms coef * x[cols] (one per row)."""
     cols = np.asarray(cols)
     return cols[:, None], np.broadcast_to(np.asarray(coef, float), cols.shape)[:, None], np.zeros(len(cols))
 
 
 class _Rows:
-    """Sparse constraint rows lo <= sum of terms <= hi, accumulated in blocks."""
+    """Sparse constraint rows lo <= sum of terms <= hi, accumulated in blocks; a term is
+    (cols (R, E), coefs (R, E), const (R,)), with cols < 0 for entries folded into const."""
 
     def __init__(self):
         self.parts, self.lo, self.hi, self.count = [], [], [], 0
@@ -176,11 +184,10 @@ class _Rows:
         self.hi.append(np.broadcast_to(hi, (r,)) - const)
         self.count += r
 
-    def merged(self, other: "_Rows") -> "_Rows":
+    def __add__(self, other: "_Rows") -> "_Rows":
         out = _Rows()
-        out.parts, out.lo, out.hi = self.parts + [(r + self.count, c, v) for r, c, v in other.parts], \
-            self.lo + other.lo, self.hi + other.hi
-        out.count = self.count + other.count
+        out.parts = self.parts + [(r + self.count, c, v) for r, c, v in other.parts]
+        out.lo, out.hi, out.count = self.lo + other.lo, self.hi + other.hi, self.count + other.count
         return out
 
     def constraint(self, n_cols: int) -> LinearConstraint:
@@ -189,27 +196,26 @@ class _Rows:
         return LinearConstraint(a, np.concatenate(self.lo), np.concatenate(self.hi))
 
 
-def _directions(m: int) -> np.ndarray:
-    a = 2.0 * np.pi * np.arange(m) / m
+def _directions(m: int, offset: float = 0.0) -> np.ndarray:
+    """(m, 2) unit vectors at angles (2 pi j + offset) / m."""
+    a = (2.0 * np.pi * np.arange(m) + offset) / m
     u = np.stack([np.cos(a), np.sin(a)], axis=1)
     return np.where(np.abs(u) < 1e-12, 0.0, u)  # exact zeros on the axes
 
 
-def _cone_rows(rows: "_Rows", lay: "_Layout", x1, x2, levels: int):
-    """Ben-Tal--Nemirovski lifted regular 2^(levels+1)-gon: adds rows and returns the column of
-    xi_levels, with  cos(pi / 2^(levels+1)) |(x1, x2)| <= xi_levels  always and  xi_levels <= |(x1, x2)|
-    attainable (any upper bound put on it bounds the norm within that factor).
-
-    x1, x2: terms of R linear expressions; O(levels) rows per expression instead of 2^levels.
-    The construction folds the angle of (|x1|, |x2|) by reflections: after j folds it lies in
-    [0, pi / 2^(j+1)], and the first coordinate is the norm times the cosine of that angle."""
+def _cone(rows: _Rows, alloc, x1, x2, sides: int):
+    """Lifted regular ``sides``-gon norm of R expressions (x1, x2) (Ben-Tal and Nemirovski): adds
+    rows, returns the columns t with  cos(pi / sides) |(x1, x2)| <= t  on every feasible point, and
+    t = |(x1, x2)|_sides attainable. The angle of (|x1|, |x2|) is folded by reflections: after j folds
+    it lies in [0, pi / 2^(j+1)] and the first coordinate is the norm times its cosine. The polygon
+    has its vertices on the axes: |x|_sides = max_j u_j . x, u_j at angles (2j + 1) pi / sides.
+    ``alloc(shape)`` gives new column indices."""
+    levels = int(round(math.log2(sides))) - 1
     r = len(x1[0])
-    xi, eta = lay.alloc((r, levels + 1)), lay.alloc((r, levels + 1))
+    xi, eta = alloc((r, levels + 1)), alloc((r, levels + 1))
     for sign in (1.0, -1.0):  # xi_0 >= |x1|, eta_0 >= |x2|
-        neg = (x1[0], -sign * x1[1], -sign * x1[2])
-        rows.add([_var(xi[:, 0], 1.0), neg], lo=0.0)
-        neg = (x2[0], -sign * x2[1], -sign * x2[2])
-        rows.add([_var(eta[:, 0], 1.0), neg], lo=0.0)
+        rows.add([_var(xi[:, 0], 1.0), (x1[0], -sign * x1[1], -sign * x1[2])], lo=0.0)
+        rows.add([_var(eta[:, 0], 1.0), (x2[0], -sign * x2[1], -sign * x2[2])], lo=0.0)
     for j in range(1, levels + 1):
         c, s = math.cos(math.pi / 2 ** (j + 1)), math.sin(math.pi / 2 ** (j + 1))
         rows.add([_var(xi[:, j], 1.0), _var(xi[:, j - 1], -c), _var(eta[:, j - 1], -s)], lo=0.0, hi=0.0)
@@ -219,10 +225,18 @@ def _cone_rows(rows: "_Rows", lay: "_Layout", x1, x2, levels: int):
     return xi[:, levels]
 
 
+@dataclass(frozen=True)
+class _Core:
+    """Speed, length and climb rows over the base columns plus ``n_cols - n_base`` auxiliaries."""
+
+    rows: _Rows
+    n_cols: int
+
+
 # ---------------------------------------------------------------- disjunctions
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Family:
     """Disjunctions "some face f holds at both ends of interval k": n_f . r >= b_f, r = p_i - p_j or p_i."""
 
@@ -234,26 +248,21 @@ class _Family:
     k: np.ndarray  # (Q,) interval
     lo: np.ndarray  # (Q, F) lower bound of n_f . r at both ends (big-M = b_f - lo)
     possible: np.ndarray  # (Q, F) bool: the face can hold at both ends
-    group: np.ndarray  # (Q,) pair or agent index: neighbours share it
+    group: np.ndarray  # (Q,) pair or agent index: members of a group differ in k only
 
-    def take(self, keep):
+    def take(self, keep) -> "_Family":
         j = None if self.j is None else self.j[keep]
         return _Family(self.label, self.normals, self.offsets, self.i[keep], j, self.k[keep], self.lo[keep],
                        self.possible[keep], self.group[keep])
 
     def slack(self, P: np.ndarray) -> np.ndarray:
         """(Q, F): min over both ends of n_f . r - b_f for positions P (N, K+1, dim)."""
-        out = None
-        for t in (0, 1):
-            r = P[self.i, self.k + t] - (0.0 if self.j is None else P[self.j, self.k + t])
-            s = r @ self.normals.T - self.offsets
-            out = s if out is None else np.minimum(out, s)
-        return out
+        ends = [P[self.i, self.k + t] - (0.0 if self.j is None else P[self.j, self.k + t]) for t in (0, 1)]
+        return np.minimum(*(r @ self.normals.T - self.offsets for r in ends))
 
-    def face_rows(self, lay: _Layout, faces, z_cols=None) -> _Rows:
-        """Rows n_f . r_t - (b_f - lo) z >= lo for (member, face) pairs ``faces`` = (q, f) arrays, both
-        ends t; with z_cols None the faces are imposed (n_f . r_t >= b_f)."""
-        q, f = faces
+    def face_rows(self, lay: _Layout, q, f, z_cols=None) -> _Rows:
+        """Rows of (member, face) pairs (q, f) at both ends: n_f . r >= b_f when z_cols is None,
+        else the big-M form n_f . r - (b_f - lo) z >= lo."""
         rows = _Rows()
         for t in (0, 1):
             terms = [lay.terms(self.i[q], self.k[q] + t, self.normals[f])]
@@ -266,127 +275,9 @@ class _Family:
         return rows
 
 
-class _Model:
-    """Everything but the binaries: timeline, layout, core rows, disjunction families, pre-checks."""
-
-    def __init__(self, scn: Scenario, fine: np.ndarray, kw: dict):
-        self.scn = scn
-        self.dim = dim = 2 if scn.planar else 3
-        lo, hi = np.array(scn.domain.min[:dim]), np.array(scn.domain.max[:dim])
-        self.box = (lo, hi)
-        self.margin = 1e-6 * float(np.max(hi - lo))  # absorbs LP tolerances: the plan keeps d_c exactly
-        self.starts = np.array([a.start[:dim] for a in scn.agents])
-        self.goals = np.array([a.goal[:dim] for a in scn.agents])
-        self.vmax = np.array([a.v_max for a in scn.agents])
-        self.tl = tl = _Timeline.build(scn, fine, kw["steps"] or 24)
-        self.lay = _Layout(self.starts, self.goals, tl)
-        self.levels = int(round(math.log2(kw["polygon_sides"]))) - 1
-        self.speed_factor = math.cos(math.pi / kw["polygon_sides"]) ** (dim - 1) * (1.0 - 1e-7)
-        self.failures = self._reachability()
-        self.core = self._core()
-        # reachable balls: |p_i(k) - start| <= rs, |p_i(k) - goal| <= rg (true speed <= v_max)
-        t_first, t_last = tl.tau[tl.first][:, None], tl.tau[tl.last][:, None]
-        self.rs = self.vmax[:, None] * np.clip(tl.tau[None] - t_first, 0.0, None)
-        self.rg = self.vmax[:, None] * np.clip(t_last - tl.tau[None], 0.0, None)
-        self.families = [self._family("separation", *self._separation_faces(kw["separation_sides"]), pair=True)]
-        for o, (normals, offsets) in enumerate(_obstacle_faces(scn, dim, kw["obstacle_sides"])):
-            if len(normals):
-                self.families.append(self._family(f"obstacles[{o}] ({scn.obstacles[o].kind})", normals, offsets))
-
-    def _reachability(self) -> list[dict]:
-        tl, out = self.tl, []
-        for n, a in enumerate(self.scn.agents):
-            span = tl.tau[tl.last[n]] - tl.tau[tl.first[n]]
-            need = float(np.linalg.norm(self.goals[n] - self.starts[n]))
-            if need > a.v_max * span:
-                out.append({"agent": a.id, "reason": f"milp: goal out of reach: {need:.4g} m in {span:g} s (start "
-                            f"and deadline on the time base) needs {need / max(span, 1e-12):.4g} m/s > v_max "
-                            f"{a.v_max:g} m/s"})
-            elif self.dim == 3 and a.climb_max is not None and abs(self.goals[n, 2] - self.starts[n, 2]) > a.climb_max * span:
-                out.append({"agent": a.id, "reason": f"milp: climb of {abs(self.goals[n, 2] - self.starts[n, 2]):.4g} m "
-                            f"in {span:g} s exceeds climb_max {a.climb_max:g} m/s"})
-        return out
-
-    def _core(self) -> _Rows:
-        """Speed, length and climb rows of every moving interval: norm(d) <= l and norm(d) <= cap with
-        the lifted polygon norm (nested in 3D: norm of (norm of d_xy, d_z))."""
-        lay, tl, dim = self.lay, self.tl, self.dim
-        rows = _Rows()
-        i, k = np.nonzero(lay.moving)
-        cap = self.vmax[i] * (tl.tau[k + 1] - tl.tau[k]) * self.speed_factor
-
-        def disp(axis):  # d_i(k)[axis]
-            e = np.zeros((len(i), dim))
-            e[:, axis] = 1.0
-            return lay.terms(i, k + 1, e), lay.terms(i, k, e, -1.0)
-
-        def join(pair):  # two term triples -> one (cols, coefs, const) of the difference
-            (c1, v1, k1), (c2, v2, k2) = pair
-            return np.hstack([c1, c2]), np.hstack([v1, v2]), k1 + k2
-
-        norm = _cone_rows(rows, lay, join(disp(0)), join(disp(1)), self.levels)
-        if dim == 3:
-            norm = _cone_rows(rows, lay, _var(norm, 1.0), join(disp(2)), self.levels)
-            climb = np.array([a.climb_max if a.climb_max is not None else np.inf for a in self.scn.agents])[i]
-            lim = climb * (tl.tau[k + 1] - tl.tau[k])
-            ok = np.isfinite(lim)
-            dz = join(disp(2))
-            rows.add([tuple(t[ok] for t in dz)], lo=-lim[ok], hi=lim[ok])
-        rows.add([_var(norm, 1.0)], hi=cap)
-        rows.add([_var(norm, 1.0), _var(lay.lcol[i, k], -1.0)], hi=0.0)
-        return rows
-
-    def _separation_faces(self, sides):
-        normals = _directions(sides) if self.dim == 2 else np.vstack([np.eye(3), -np.eye(3)])
-        return normals, np.full(len(normals), self.scn.separation + self.margin)
-
-    def _support(self, normals):
-        """(N, K+1, F) lower and upper bounds of n_f . p_i(k) over each agent's reachable set."""
-        lo_box, hi_box = self.box
-        box_lo = np.minimum(normals * lo_box, normals * hi_box).sum(axis=1)
-        box_hi = np.maximum(normals * lo_box, normals * hi_box).sum(axis=1)
-        ns, ng = self.starts @ normals.T, self.goals @ normals.T  # (N, F)
-        rs, rg = self.rs[..., None], self.rg[..., None]
-        lo = np.maximum(np.maximum(ns[:, None] - rs, ng[:, None] - rg), box_lo)
-        hi = np.minimum(np.minimum(ns[:, None] + rs, ng[:, None] + rg), box_hi)
-        return lo, hi
-
-    def _family(self, label, normals, offsets, pair=False) -> _Family:
-        """Members (pairs or agents x intervals in the airspace), minus those every feasible plan
-        satisfies; a member no face can satisfy is a failure."""
-        n, tl = len(self.scn.agents), self.tl
-        k_all = np.arange(len(tl.tau) - 1)
-        if pair:
-            pi, pj = np.triu_indices(n, 1)
-            inside = (k_all >= np.maximum(tl.first[pi], tl.first[pj])[:, None]) & \
-                     (k_all < np.minimum(tl.end[pi], tl.end[pj])[:, None])
-            g, k = np.nonzero(inside)
-            i, j = pi[g], pj[g]
-        else:
-            g, k = np.nonzero((k_all >= tl.first[:, None]) & (k_all < tl.end[:, None]))
-            i, j = g, None
-        lo_p, hi_p = self._support(normals)
-        lo = hi = None
-        for t in (0, 1):
-            a_lo, a_hi = lo_p[i, k + t], hi_p[i, k + t]
-            if j is not None:
-                a_lo, a_hi = a_lo - hi_p[j, k + t], a_hi - lo_p[j, k + t]
-            lo = a_lo if lo is None else np.minimum(lo, a_lo)
-            hi = a_hi if hi is None else np.minimum(hi, a_hi)
-        fam = _Family(label, normals, offsets, i, j, k, lo, hi >= offsets, g)
-        always = (lo >= offsets).any(axis=1)
-        never = ~fam.possible.any(axis=1)
-        for q in np.flatnonzero(never)[:1]:  # one line per family is enough to say why
-            who = self.scn.agents[i[q]].id + ("" if j is None else f" and {self.scn.agents[j[q]].id}")
-            self.failures.append({"agent": self.scn.agents[i[q]].id, "reason":
-                                  f"milp: {label} cannot hold for {who} on [{tl.tau[k[q]]:g}, {tl.tau[k[q] + 1]:g}] s "
-                                  f"(fixed start/goal or out of reach in the MILP's polygonal model)"})
-        return fam.take(~always & ~never)
-
-
 def _obstacle_faces(scn: Scenario, dim: int, sides: int):
     """Per obstacle (normals (F, dim), offsets (F,)): outside iff some n_f . p >= b_f, which keeps
-    the obstacle clearance from the true shape (the polytope circumscribes the dilated shape)."""
+    the clearance from the true shape (the polytope circumscribes the shape dilated by it)."""
     c = scn.obstacle_clearance
     z_lo, z_hi = scn.domain.min[2], scn.domain.max[2]
     axes = np.vstack([np.eye(dim), -np.eye(dim)])
@@ -397,8 +288,7 @@ def _obstacle_faces(scn: Scenario, dim: int, sides: int):
             lo, hi = np.array(o.min[:dim]), np.array(o.max[:dim])
             out.append((axes, np.concatenate([hi + c, -(lo - c)])))
         elif isinstance(o, Cylinder):
-            centre = np.array(o.center)
-            off = ring @ centre + o.radius + c
+            off = ring @ np.array(o.center) + o.radius + c
             if dim == 2:
                 out.append((ring, off))
             else:
@@ -407,9 +297,8 @@ def _obstacle_faces(scn: Scenario, dim: int, sides: int):
                 out.append((n3, np.concatenate([off, [z1 + c, -(z0 - c)]])))
         elif isinstance(o, Sphere):
             centre = np.array(o.center)
-            if dim == 2:
-                dz = z_lo - centre[2]
-                r2 = (o.radius + c) ** 2 - dz**2  # the dilated ball's slice by the plane
+            if dim == 2:  # the dilated ball's slice by the plane, if any
+                r2 = (o.radius + c) ** 2 - (z_lo - centre[2]) ** 2
                 out.append((ring, ring @ centre[:2] + math.sqrt(r2)) if r2 > 0 else (np.zeros((0, 2)), np.zeros(0)))
             else:
                 corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) / math.sqrt(3.0)
@@ -426,119 +315,305 @@ def _unsupported(scn: Scenario) -> list[dict]:
     return out
 
 
+# ---------------------------------------------------------------- the model
+
+
+class _Model:
+    """Everything but the binaries: timeline, columns, cores, disjunction families, pre-checks."""
+
+    def __init__(self, scn: Scenario, tl: _Timeline, kw: dict, role=None, frozen=None):
+        """``role`` (N,) FREE / FROZEN / IGNORED (default: all FREE); ``frozen`` (N, K+1, dim)
+        positions of the FROZEN agents."""
+        n = len(scn.agents)
+        self.scn, self.tl = scn, tl
+        self.role = np.full(n, FREE) if role is None else np.asarray(role)
+        self.dim = dim = 2 if scn.planar else 3
+        self.box = np.array(scn.domain.min[:dim]), np.array(scn.domain.max[:dim])
+        self.margin = 1e-6 * float(np.max(self.box[1] - self.box[0]))  # absorbs LP tolerances
+        self.starts = np.array([a.start[:dim] for a in scn.agents])
+        self.goals = np.array([a.goal[:dim] for a in scn.agents])
+        self.vmax = np.array([a.v_max for a in scn.agents])
+        self.lay = _Layout(self.starts, self.goals, tl, self.role, frozen)
+        self.failures = self._reachability()
+        # true speed <= v_max: the polish's cap covers its own polygon, the MILP's cap both, so
+        # every MILP incumbent is feasible for the polish
+        self.sides = kw["polygon_sides"]
+        fine_c = math.cos(math.pi / _POLISH_SIDES) ** (dim - 1) * (1.0 - 1e-7)
+        coarse_c = math.cos(math.pi / self.sides) ** (dim - 1)
+        self.milp_core = self._core(self.sides, fine_c * coarse_c)
+        self.polish_core = self._core(_POLISH_SIDES, fine_c)
+        # where each agent can be (true speed <= v_max): balls around centres cs, cg (N, K+1, dim)
+        # of radii rs, rg (N, K+1); a frozen agent is exactly at its trajectory
+        self.cs = np.broadcast_to(self.starts[:, None], self.lay.const.shape).copy()
+        self.cg = np.broadcast_to(self.goals[:, None], self.lay.const.shape).copy()
+        self.rs = self.vmax[:, None] * np.clip(tl.tau[None] - tl.tau[tl.first][:, None], 0.0, None)
+        self.rg = self.vmax[:, None] * np.clip(tl.tau[tl.last][:, None] - tl.tau[None], 0.0, None)
+        fz = self.role == FROZEN
+        self.cs[fz] = self.cg[fz] = self.lay.const[fz]
+        self.rs[fz] = self.rg[fz] = 0.0
+        sep = _directions(kw["separation_sides"]) if dim == 2 else np.vstack([np.eye(3), -np.eye(3)])
+        self.families = [self._family("separation", sep, np.full(len(sep), scn.separation + self.margin), pair=True)]
+        for o, (normals, offsets) in enumerate(_obstacle_faces(scn, dim, kw["obstacle_sides"])):
+            if len(normals):
+                label = f"clearance from obstacles[{o}] ({scn.obstacles[o].kind})"
+                self.families.append(self._family(label, normals, offsets + self.margin))
+
+    def _reachability(self) -> list[dict]:
+        tl, out = self.tl, []
+        for n, a in enumerate(self.scn.agents):
+            if self.role[n] != FREE:
+                continue
+            span = tl.tau[tl.last[n]] - tl.tau[tl.first[n]]
+            need = float(np.linalg.norm(self.goals[n] - self.starts[n]))
+            rise = abs(self.goals[n, -1] - self.starts[n, -1]) if self.dim == 3 else 0.0
+            if need > a.v_max * span:
+                out.append({"agent": a.id, "reason": f"milp: goal out of reach: {need:.4g} m in {span:g} s (start and "
+                            f"deadline on the time base) needs {need / max(span, 1e-12):.4g} m/s > v_max {a.v_max:g} m/s"})
+            elif a.climb_max is not None and rise > a.climb_max * span:
+                out.append({"agent": a.id, "reason": f"milp: climb of {rise:.4g} m in {span:g} s exceeds "
+                            f"climb_max {a.climb_max:g} m/s"})
+        return out
+
+    def _core(self, sides: int, factor: float) -> _Core:
+        """|d|_sides <= l and |d|_sides <= v_max dt factor for every moving interval (3D: nested
+        norm of (|d_xy|, d_z)), and |d_z| <= climb_max dt."""
+        lay, tl, dim = self.lay, self.tl, self.dim
+        rows, n = _Rows(), [lay.n_base]
+
+        def alloc(shape):
+            cols = n[0] + np.arange(int(np.prod(shape))).reshape(shape)
+            n[0] += cols.size
+            return cols
+
+        i, k = np.nonzero(lay.moving)
+        dt = tl.tau[k + 1] - tl.tau[k]
+
+        def disp(axis):  # d_i(k)[axis] as one term
+            e = np.zeros((len(i), dim))
+            e[:, axis] = 1.0
+            (c1, v1, k1), (c2, v2, k2) = lay.terms(i, k + 1, e), lay.terms(i, k, e, -1.0)
+            return np.hstack([c1, c2]), np.hstack([v1, v2]), k1 + k2
+
+        norm = _cone(rows, alloc, disp(0), disp(1), sides)
+        if dim == 3:
+            norm = _cone(rows, alloc, _var(norm, 1.0), disp(2), sides)
+            climb = np.array([np.inf if a.climb_max is None else a.climb_max for a in self.scn.agents])[i] * dt
+            ok = np.isfinite(climb)
+            rows.add([tuple(t[ok] for t in disp(2))], lo=-climb[ok], hi=climb[ok])
+        rows.add([_var(norm, 1.0)], hi=self.vmax[i] * dt * factor)
+        rows.add([_var(norm, 1.0), _var(lay.lcol[i, k], -1.0)], hi=0.0)
+        return _Core(rows, n[0])
+
+    def _support(self, normals):
+        """(N, K+1, F) lower and upper bounds of n_f . p_i(k) over each agent's reachable set."""
+        lo_box, hi_box = self.box
+        box_lo = np.minimum(normals * lo_box, normals * hi_box).sum(axis=1)
+        box_hi = np.maximum(normals * lo_box, normals * hi_box).sum(axis=1)
+        ns, ng = self.cs @ normals.T, self.cg @ normals.T  # (N, K+1, F)
+        rs, rg = self.rs[..., None], self.rg[..., None]
+        lo = np.maximum(np.maximum(ns - rs, ng - rg), box_lo)
+        hi = np.minimum(np.minimum(ns + rs, ng + rg), box_hi)
+        return lo, hi
+
+    def _family(self, label, normals, offsets, pair=False) -> _Family:
+        """Members: pairs (or agents) x intervals in the airspace, less those that every plan
+        satisfies by reachability; a member that no face can satisfy is a failure."""
+        n, tl = len(self.scn.agents), self.tl
+        k_all = np.arange(len(tl.tau) - 1)
+        role = self.role
+        if pair:
+            pi, pj = np.triu_indices(n, 1)
+            flown = (k_all >= np.maximum(tl.first[pi], tl.first[pj])[:, None]) & \
+                    (k_all < np.minimum(tl.end[pi], tl.end[pj])[:, None]) & \
+                    (((role[pi] == FREE) | (role[pj] == FREE)) & (role[pi] != IGNORED) & (role[pj] != IGNORED))[:, None]
+            g, k = np.nonzero(flown)
+            i, j = pi[g], pj[g]
+        else:
+            g, k = np.nonzero((k_all >= tl.first[:, None]) & (k_all < tl.end[:, None]) & (role == FREE)[:, None])
+            i, j = g, None
+        lo_p, hi_p = self._support(normals)
+        lo = hi = None
+        for t in (0, 1):
+            a_lo, a_hi = lo_p[i, k + t], hi_p[i, k + t]
+            if j is not None:
+                a_lo, a_hi = a_lo - hi_p[j, k + t], a_hi - lo_p[j, k + t]
+            lo = a_lo if lo is None else np.minimum(lo, a_lo)
+            hi = a_hi if hi is None else np.minimum(hi, a_hi)
+        fam = _Family(label, normals, offsets, i, j, k, lo, hi >= offsets, g)
+        always, never = (lo >= offsets).any(axis=1), ~fam.possible.any(axis=1)
+        for q in np.flatnonzero(never)[:1]:  # the first one says why
+            who = self.scn.agents[i[q]].id + ("" if j is None else f" and {self.scn.agents[j[q]].id}")
+            self.failures.append({"agent": self.scn.agents[i[q]].id, "reason":
+                                  f"milp: {label} cannot hold for {who} on [{tl.tau[k[q]]:g}, {tl.tau[k[q] + 1]:g}] s "
+                                  "(at a fixed start or goal, or out of reach, in the MILP's polygonal model)"})
+        return fam.take(~always & ~never)
+
+    def bounds(self, n_cols: int, z_ub=None) -> Bounds:
+        """Positions in the domain, auxiliaries >= 0, binaries in [0, z_ub] after n_cols."""
+        lay = self.lay
+        n_bin = 0 if z_ub is None else len(z_ub)
+        lo, hi = np.zeros(n_cols + n_bin), np.full(n_cols + n_bin, np.inf)
+        free = lay.col >= 0
+        axis = np.broadcast_to(np.arange(self.dim), lay.col.shape)[free]
+        lo[lay.col[free]], hi[lay.col[free]] = self.box[0][axis], self.box[1][axis]
+        if n_bin:
+            hi[n_cols:] = z_ub
+        return Bounds(lo, hi)
+
+    def objective_value(self, P: np.ndarray) -> float:
+        """The MILP's objective at positions P (N, K+1, dim): sum of the polygon norms |d|_M."""
+        d = np.diff(P, axis=1)[self.lay.moving]
+        u = _directions(self.sides, np.pi)  # the lifted polygon's face normals (vertices on the axes)
+        norm = (d[:, :2] @ u.T).max(axis=1)
+        if self.dim == 3:
+            norm = (np.stack([norm, d[:, 2]], axis=1) @ u.T).max(axis=1)
+        return float(norm.sum())
+
+    def objective(self, n: int) -> np.ndarray:
+        c = np.zeros(n)
+        c[self.lay.lcol[self.lay.moving]] = 1.0
+        return c
+
+
 # ---------------------------------------------------------------- solve
 
 
-def _bounds(model: _Model, n_bin: int, z_ub=None) -> Bounds:
-    lay = model.lay
-    lo = np.zeros(lay.n_cont + n_bin)
-    hi = np.full(lay.n_cont + n_bin, np.inf)
-    free = lay.col >= 0
-    axis = np.broadcast_to(np.arange(model.dim), lay.col.shape)[free]
-    lo[lay.col[free]], hi[lay.col[free]] = model.box[0][axis], model.box[1][axis]
-    if n_bin:
-        hi[lay.n_cont:] = 1.0 if z_ub is None else z_ub
-    return Bounds(lo, hi)
-
-
-def _objective(model: _Model, n_bin: int) -> np.ndarray:
-    c = np.zeros(model.lay.n_cont + n_bin)
-    c[model.lay.lcol[model.lay.moving]] = 1.0
-    return c
-
-
-def _binary_rows(model: _Model, families: list[_Family]):
-    """Big-M rows of the given members: (rows, binary count, binary upper bounds)."""
-    rows, base, ubs = _Rows(), model.lay.n_cont, []
+def _binary_rows(model: _Model, families: list[_Family], base: int):
+    """Big-M rows of the members given, binaries from column ``base``: (rows, binary upper bounds)."""
+    rows, ubs = _Rows(), []
     for fam in families:
         nq, nf = fam.possible.shape
         z = base + np.arange(nq * nf).reshape(nq, nf)
         q, f = np.nonzero(fam.possible)
-        rows = rows.merged(fam.face_rows(model.lay, (q, f), z[q, f]))
+        rows = rows + fam.face_rows(model.lay, q, f, z[q, f])
         rows.add([(z, np.ones((nq, nf)), np.zeros(nq))], lo=1.0)  # some face holds
         ubs.append(fam.possible.astype(float).ravel())
         base += nq * nf
-    n_bin = base - model.lay.n_cont
-    return rows, n_bin, (np.concatenate(ubs) if ubs else np.zeros(0))
+    return rows, (np.concatenate(ubs) if ubs else np.zeros(0))
 
 
-def _solve(model: _Model, kw: dict, info: dict, phases: dict, say):
-    """Lazy rounds of MILPs, then the polish; returns (positions (N, K+1, dim) or None, failures).
+@dataclass
+class _Run:
+    best: tuple | None = None  # (objective, positions (N, K+1, dim)) of the best conflict-free incumbent
+    bound: float = -np.inf  # best dual bound of the rounds (a lower bound of the full model)
+    rounds: int = 0
+    binaries: int = 0
+    infeasible: bool = False
+
+
+def _lazy(model: _Model, kw: dict, deadline: float, say, upper: float = np.inf) -> _Run:
+    """Lazy MILP rounds on ``model`` until a round's solution is conflict-free.
 
     Scouting rounds use a loose gap (their solutions only serve to find violated disjunctions);
-    once one is conflict-free its active set is re-solved at ``mip_rel_gap``. Every round is a
-    relaxation of the full model, so the best of their dual bounds is a valid lower bound, and the
-    best conflict-free incumbent is returned with its gap to it when time runs out."""
-    t0 = time.perf_counter()
-    deadline = t0 + kw["time_limit"]
-    fams = model.families
+    once one is conflict-free its set is re-solved at ``mip_rel_gap``. Each round is a relaxation of
+    the full model, so every dual bound is a lower bound of it; the rounds stop early once that
+    bound is within the gap of ``upper`` (the objective of a known plan)."""
+    fams, core = model.families, model.milp_core
     active = [np.full(len(f.i), not kw["lazy"]) for f in fams]
     tol = 0.5 * model.margin
     gap = max(kw["mip_rel_gap"], _SCOUT_GAP)
-    best, bound, rnd, res = None, -np.inf, 0, None
+    run = _Run()
     while (left := deadline - time.perf_counter()) > 0:
-        rnd += 1
-        sub = [f.take(a) for f, a in zip(fams, active)]
-        rows, n_bin, z_ub = _binary_rows(model, sub)
-        say(f"milp round {rnd}: {sum(int(a.sum()) for a in active)} disjunctions, {n_bin} binaries, gap {gap:g}")
-        integrality = np.concatenate([np.zeros(model.lay.n_cont), np.ones(n_bin)])
-        res = milp(_objective(model, n_bin), integrality=integrality, bounds=_bounds(model, n_bin, z_ub),
-                   constraints=model.core.merged(rows).constraint(model.lay.n_cont + n_bin),
+        run.rounds += 1
+        rows, z_ub = _binary_rows(model, [f.take(a) for f, a in zip(fams, active)], core.n_cols)
+        n = core.n_cols + len(z_ub)
+        say(f"round {run.rounds}: {sum(int(a.sum()) for a in active)} disjunctions, {len(z_ub)} binaries, gap {gap:g}")
+        res = milp(model.objective(n), integrality=(np.arange(n) >= core.n_cols).astype(int),
+                   bounds=model.bounds(core.n_cols, z_ub), constraints=(core.rows + rows).constraint(n),
                    options={"time_limit": left, "mip_rel_gap": gap, "disp": False})
-        info.update(rounds=rnd, binaries=n_bin)
+        run.binaries = len(z_ub)
         if res.x is None:
+            run.infeasible = res.status == 2
             break
-        dual = getattr(res, "mip_dual_bound", None)  # absent when there are no binaries (an LP)
-        bound = max(bound, res.fun if dual is None else dual)
+        dual = getattr(res, "mip_dual_bound", None)  # absent without binaries (an LP)
+        run.bound = max(run.bound, res.fun if dual is None else dual)
         P = model.lay.positions(res.x)
-        slack = [f.slack(P).max(axis=1) for f in fams]
-        if not any(((s < -tol) & ~a).any() for s, a in zip(slack, active)):
-            if best is None or res.fun < best[0]:
-                best = (res.fun, P)
+        bad = [(f.slack(P).max(axis=1) < -tol) & ~a for f, a in zip(fams, active)]
+        if not any(b.any() for b in bad):
+            if run.best is None or res.fun < run.best[0]:
+                run.best = (res.fun, P)
             if gap <= kw["mip_rel_gap"] or res.status != 0:
                 break
-            gap = kw["mip_rel_gap"]  # the scouting set is complete: now solve it tightly
+            gap = kw["mip_rel_gap"]  # the scouting set is complete: solve it tightly
             continue
-        for f, a, s in zip(fams, active, slack):  # add the violated members and their neighbours in time
-            b = (s < -tol) & ~a
-            grid = np.zeros((f.group.max() + 1 if len(f.group) else 0, len(model.tl.tau) + 1), bool)
+        if run.bound >= upper * (1.0 - kw["mip_rel_gap"]):
+            break
+        for f, a, b in zip(fams, active, bad):  # add the violated members and their neighbours in time
+            grid = np.zeros((f.group.max() + 1 if len(f.group) else 0, len(model.tl.tau) + _WINDOW), bool)
             for dk in range(-_WINDOW, _WINDOW + 1):
                 grid[f.group[b], np.clip(f.k[b] + dk, 0, None)] = True
             a |= grid[f.group, f.k]
-    info["seconds"] = time.perf_counter() - t0
-    phases["milp"] = info["seconds"]
-    if best is None:
-        infeasible = res is not None and res.status == 2
-        reason = ("the MILP is infeasible (in its conservative model: polygonal separation and speed, "
-                  f"{len(model.tl.tau) - 1} decision steps)") if infeasible else \
-            f"no conflict-free solution within the time limit of {kw['time_limit']:g} s ({rnd} rounds)"
-        return None, [{"agent": "*", "reason": "milp: " + reason}]
-    objective = float(best[0])
-    rel = max(objective - bound, 0.0) / max(abs(objective), 1e-12)
-    info.update(status="solved", optimal=bool(rel <= kw["mip_rel_gap"] + 1e-12), objective=objective,
-                lower_bound=float(bound), gap=float(rel))
+    return run
+
+
+def _sequential(model: _Model, kw: dict, deadline: float, say):
+    """A conflict-free plan of the same model by priority planning: each agent in turn (priority,
+    else the longest first) against the trajectories of those before it. (N, K+1, dim) or None."""
+    scn, n = model.scn, len(model.scn.agents)
+    straight = np.linalg.norm(model.goals - model.starts, axis=1)
+    order = sorted(range(n), key=lambda i: (scn.agents[i].priority or math.inf, -straight[i]))
+    role, frozen = np.full(n, IGNORED), model.lay.const.copy()
+    for i in order:
+        r = role.copy()
+        r[i] = FREE
+        sub = _Model(scn, model.tl, kw, r, frozen)
+        if sub.failures:
+            return None
+        run = _lazy(sub, kw, deadline, lambda m: say(f"milp sequential {scn.agents[i].id} {m}"))
+        if run.best is None:
+            return None
+        frozen[i] = _polish(sub, run.best[1])[i]
+        role[i] = FROZEN
+    return frozen
+
+
+def _solve(model: _Model, kw: dict, info: dict, phases: dict, say):
+    """Priority plan (an upper bound), lazy MILP rounds on the full model, polish of the better
+    plan; returns (positions (N, K+1, dim) or None, failures)."""
+    t0 = time.perf_counter()
+    deadline = t0 + kw["time_limit"]
+    seq = _sequential(model, kw, deadline, say)
     t1 = time.perf_counter()
-    P = _polish(model, best[1])
-    phases["polish"] = time.perf_counter() - t1
+    phases["sequential"] = t1 - t0
+    upper = np.inf if seq is None else model.objective_value(seq)
+    run = _lazy(model, kw, deadline, lambda m: say("milp " + m), upper)
+    phases["milp"] = time.perf_counter() - t1
+    info.update(seconds=time.perf_counter() - t0, rounds=run.rounds, binaries=run.binaries,
+                sequential_length=None if seq is None else float(_lengths(seq).sum()))
+    plans = [p for p in (seq, None if run.best is None else run.best[1]) if p is not None]
+    if not plans:
+        reason = ("the MILP is infeasible (in its conservative model: polygonal separation and speed, "
+                  f"{len(model.tl.tau) - 1} decision steps)") if run.infeasible else \
+            f"no conflict-free solution within the time limit of {kw['time_limit']:g} s ({run.rounds} rounds)"
+        return None, [{"agent": "*", "reason": "milp: " + reason}]
+    t2 = time.perf_counter()
+    P = min((_polish(model, p) for p in plans), key=lambda p: _lengths(p).sum())
+    phases["polish"] = time.perf_counter() - t2
+    objective = model.objective_value(P)
+    bound = run.bound if np.isfinite(run.bound) else None
+    gap = None if bound is None else max(objective - bound, 0.0) / max(objective, 1e-12)
+    info.update(status="solved", optimal=gap is not None and gap <= kw["mip_rel_gap"] * (1 + 1e-9),
+                objective=objective, lower_bound=bound, gap=gap,
+                source="milp" if run.best is not None and P is not plans[0] or seq is None else "sequential")
     return P, []
 
 
 def _polish(model: _Model, P: np.ndarray) -> np.ndarray:
-    """Fix every disjunction at the incumbent's best face and re-solve the LP: no big-M, so no
-    integrality-tolerance slack in the constraints, and a length no worse than the incumbent's."""
-    lay = model.lay
+    """Fix every disjunction at the incumbent's best face and solve the LP with the fine norm: no
+    big-M (no integrality-tolerance slack), a length no worse than the incumbent's."""
+    lay, core = model.lay, model.polish_core
     fixed = _Rows()
     for f in model.families:
         if len(f.i):
             best = np.where(f.possible, f.slack(P), -np.inf).argmax(axis=1)
-            fixed = fixed.merged(f.face_rows(lay, (np.arange(len(f.i)), best)))
-    cons = model.core.merged(fixed)
-    res = milp(_objective(model, 0), integrality=np.zeros(lay.n_cont), bounds=_bounds(model, 0),
-               constraints=cons.constraint(lay.n_cont), options={"disp": False})
+            fixed = fixed + f.face_rows(lay, np.arange(len(f.i)), best)
+    res = milp(model.objective(core.n_cols), bounds=model.bounds(core.n_cols),
+               constraints=(core.rows + fixed).constraint(core.n_cols), options={"disp": False})
     return P if res.x is None else lay.positions(res.x)
 
 
 def _lengths(P: np.ndarray) -> np.ndarray:
+    """(N,) Euclidean lengths of decision polylines P (N, K+1, dim)."""
     return np.linalg.norm(np.diff(P, axis=1), axis=2).sum(axis=1)
 
 
@@ -548,38 +623,37 @@ def _lengths(P: np.ndarray) -> np.ndarray:
 def _result(scn, fine, tl, P, failures, info, phases, t_start) -> PlanResult:
     """Sample the decision polyline on the time base (exact: decision times are samples)."""
     t1 = time.perf_counter()
-    n_t, z0, tolerance = len(fine), scn.domain.min[2], scn.resolved_goal_tolerance()
+    n_t, tolerance = len(fine), scn.resolved_goal_tolerance()
     agents, slow = [], []
     for n, a in enumerate(scn.agents):
         pos = np.full((n_t, 3), np.nan)
         arrived = None
         if P is not None:
-            dim = P.shape[2]
-            for ax in range(dim):
+            for ax in range(P.shape[2]):
                 pos[:, ax] = np.interp(np.arange(n_t), tl.index, P[n, :, ax])
-            if dim == 2:
-                pos[:, 2] = z0
+            if P.shape[2] == 2:
+                pos[:, 2] = scn.domain.min[2]
             pos[fine < a.start_time - 1e-9] = np.nan
-            away = np.linalg.norm(pos - np.asarray(a.goal), axis=1) > tolerance
-            away_idx = np.flatnonzero(away & np.isfinite(pos[:, 0]))
-            k_arr = (away_idx[-1] + 1) if len(away_idx) else int(np.argmax(np.isfinite(pos[:, 0])))
-            arrived = float(fine[k_arr]) if k_arr < n_t else None
-            if arrived is not None and scn.after_arrival == "remove":
-                pos[k_arr + 1:] = np.nan
-            speed = np.linalg.norm(np.diff(pos, axis=0), axis=1) / np.diff(fine)
-            flying = speed[: k_arr] if arrived is not None else speed
-            flying = flying[np.isfinite(flying)]
-            if a.v_min > 0 and len(flying) and flying.min() < a.v_min - 1e-9:
-                slow.append({"agent": a.id, "min_speed": float(flying.min()), "v_min": a.v_min})
+            # arrival: from this sample on it stays within the goal tolerance
+            away = np.flatnonzero(np.linalg.norm(pos - np.asarray(a.goal), axis=1) > tolerance)
+            k_arr = away[-1] + 1 if len(away) else 0
+            if k_arr < n_t:
+                arrived = float(fine[k_arr])
+                if scn.after_arrival == "remove":
+                    pos[k_arr + 1:] = np.nan
+            speed = np.linalg.norm(np.diff(pos[: k_arr + 1], axis=0), axis=1) / np.diff(fine[: k_arr + 1])
+            speed = speed[np.isfinite(speed)]
+            if a.v_min > 0 and len(speed) and speed.min() < a.v_min - 1e-9:
+                slow.append({"agent": a.id, "min_speed": float(speed.min()), "v_min": a.v_min})
         seg = np.linalg.norm(np.diff(pos, axis=0), axis=1)
         agents.append(AgentPlan(a.id, pos, arrived, float(np.nansum(seg))))
     phases["sample"] = time.perf_counter() - t1
     total = float(sum(a.length for a in agents))
     if P is not None:
-        info["certified_gap"] = total / info["lower_bound"] - 1.0 if info["lower_bound"] else None
-        info["v_min_violations"] = slow
+        lb = info["lower_bound"]
+        info["certified_gap"] = total / lb - 1.0 if lb else None
+        info["v_min_violations"] = slow  # v_min is not modelled: agents below it before arrival
     metrics = {"total_length": total, "compute_seconds": time.perf_counter() - t_start,
                "phases": {k: round(v, 4) for k, v in phases.items()}, "milp": info}
     status = "infeasible" if failures else "solved"
-    plan_ = Plan(scn.name, "milp", status, fine, tuple(agents), tuple(failures), metrics, {})
-    return PlanResult(plan_, dict(phases))
+    return PlanResult(Plan(scn.name, "milp", status, fine, tuple(agents), tuple(failures), metrics, {}), dict(phases))

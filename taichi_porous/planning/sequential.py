@@ -52,4 +52,5 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             ctx.occupancy.clear_scratch()
         pieces[a.id].append((0.0, choice.arrival_time, choice))
         st.arrived, st.arrived_at = True, choice.arrival_time
+        st.position = ctx.planar_point(choice.vertices[-1])
     return assemble(ctx, "sequential", pieces, states, failures)

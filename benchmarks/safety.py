@@ -1,0 +1,170 @@
+"""Safety over many random scenarios: every plan is either solved AND independently verified, or
+infeasible with a stated reason. A plan reported solved that fails verification is a violation
+(must be 0); an exception is an error (must be 0).
+
+Cases: ``case(seed)`` draws a small planar scenario (``bench.scenarios.random_planar``: 4 m square,
+d_c = 0.2 m, v in [0.5, 1] m/s, deadline 20 s) with 2-4 agents, 32, 48 or 64 cells per axis and
+0-3 boxes, all from ``seed``. Methods: decentralized with information updates every tenth of the
+horizon, sequential, centralized. The planner's own status is judged (not ``cli.run_plan``'s, which
+turns a failed verification into "infeasible"): the verifier (``taichi_porous.verify``) reads the
+plan as JSON, as a user's tools would.
+
+Timing: each method plans one warm-up case per grid shape first (JIT compile or offline-cache
+load, reported as ``warmup_seconds``); ``median_seconds`` is over the timed cases, planner only.
+
+    python benchmarks/safety.py --count 200 [--json] [--methods decentralized,sequential]
+
+Exit status 1 if any violation or error occurred.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from importlib import import_module
+
+import numpy as np
+
+SHAPES = (32, 48, 64)
+METHODS = ("decentralized", "sequential", "centralized")
+UPDATE_FRACTION = 0.1  # decentralized: information updates every tenth of the horizon
+
+
+def case(seed: int) -> dict:
+    """A random small planar scenario (TOML-equivalent dict), deterministic in ``seed``."""
+    from taichi_porous.bench.scenarios import random_planar
+
+    rng = np.random.default_rng([seed, 0x5AFE])
+    cells = int(rng.choice(SHAPES))
+    doc = random_planar(int(rng.integers(2, 5)), seed=seed, cells=(cells, cells, 1), boxes=int(rng.integers(0, 4)))
+    doc["name"] = f"safety-{seed}"
+    return doc
+
+
+def options(scenario, method: str):
+    from taichi_porous.planning.single import PlannerOptions
+
+    interval = UPDATE_FRACTION * scenario.horizon if method == "decentralized" else None
+    return PlannerOptions(update_interval=interval)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One (case, method): ``kind`` solved | infeasible | violation | unexplained | error."""
+
+    seed: int
+    method: str
+    kind: str
+    seconds: float
+    cpu_seconds: float = 0.0
+    detail: str = ""
+
+
+def judge(scenario, plan_doc: dict, report) -> tuple[str, str]:
+    """(kind, detail) of a planner's plan (as JSON) and its verification report."""
+    if plan_doc["status"] == "solved":
+        if report.ok:
+            return "solved", ""
+        bad = [c for c in report.checks if not c.ok]
+        return "violation", "; ".join(f"{c.name}: worst {c.worst:.4g} vs {c.limit:.4g} ({c.detail})" for c in bad)
+    ids = {a.id for a in scenario.agents} | {"*"}
+    failures = plan_doc.get("failures") or []
+    explained = [f for f in failures if f.get("agent") in ids and str(f.get("reason") or "").strip()]
+    if plan_doc["status"] == "infeasible" and failures and len(explained) == len(failures):
+        return "infeasible", "; ".join(f"{f['agent']}: {f['reason']}" for f in failures)
+    return "unexplained", f"status {plan_doc['status']!r}, failures {failures!r}"
+
+
+def run_case(seed: int, method: str, doc: dict | None = None) -> Outcome:
+    """Plan case ``seed`` (or ``doc``) with ``method`` and judge it; exceptions become errors."""
+    from taichi_porous import scenario as scenario_mod
+    from taichi_porous import verify
+
+    s = scenario_mod.from_dict(doc or case(seed))
+    planner = import_module(f"taichi_porous.planning.{method}").plan
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        result = planner(s, options(s, method))
+    except Exception as e:  # noqa: BLE001 - any exception is the finding
+        return Outcome(seed, method, "error", time.perf_counter() - t0, time.process_time() - c0,
+                       f"{type(e).__name__}: {e}"[:500])
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    plan_doc = json.loads(json.dumps(result.plan.to_dict()))
+    try:
+        report = verify.verify(s, plan_doc)
+    except Exception as e:  # noqa: BLE001
+        return Outcome(seed, method, "error", seconds, cpu, f"verify: {type(e).__name__}: {e}"[:500])
+    kind, detail = judge(s, plan_doc, report)
+    return Outcome(seed, method, kind, seconds, cpu, detail)
+
+
+def warm_up(method: str) -> float:
+    """Plan one case per grid shape (compile / cache load); returns the seconds taken."""
+    t0 = time.perf_counter()
+    for cells in SHAPES:
+        seed = next(s for s in range(10_000) if case(s)["domain"]["cells"][0] == cells)
+        run_case(-1, method, case(seed))
+    return time.perf_counter() - t0
+
+
+def summary(outcomes: list[Outcome]) -> dict:
+    n = len(outcomes)
+    count = {k: sum(o.kind == k for o in outcomes) for k in ("solved", "infeasible", "violation", "unexplained", "error")}
+    times = [o.seconds for o in outcomes if o.kind != "error"]
+    cpu = [o.cpu_seconds for o in outcomes if o.kind != "error"]
+    return {"cases": n, **{f"{k}_fraction": round(v / max(n, 1), 4) for k, v in count.items() if k in ("solved", "infeasible")},
+            "violations": count["violation"], "unexplained": count["unexplained"], "errors": count["error"],
+            "median_seconds": round(float(np.median(times)), 4) if times else None,
+            "median_cpu_seconds": round(float(np.median(cpu)), 4) if cpu else None}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--count", type=int, default=200, help="random scenarios (seeds start..start+count-1)")
+    ap.add_argument("--start", type=int, default=0, help="first seed")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--arch", default="cpu", choices=["auto", "cpu", "cuda", "vulkan"])
+    ap.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    args = ap.parse_args(argv)
+    methods = [m for m in args.methods.split(",") if m]
+    unknown = set(methods) - set(METHODS)
+    if unknown or args.count < 1:
+        ap.error(f"methods from {', '.join(METHODS)}; count >= 1")
+
+    from taichi_porous import runtime
+
+    info = runtime.init(args.arch)
+    seeds = range(args.start, args.start + args.count)
+    result = {"arch": info.arch, "threads": info.threads, "seeds": [seeds.start, seeds.stop - 1], "methods": {}}
+    bad = []
+    for method in methods:
+        warm = warm_up(method)
+        outcomes = []
+        for seed in seeds:
+            o = run_case(seed, method)
+            outcomes.append(o)
+            if o.kind in ("violation", "unexplained", "error"):
+                bad.append(o)
+            if not args.json:
+                print(f"\r{method}: {len(outcomes)}/{len(seeds)}", end="", file=sys.stderr, flush=True)
+        if not args.json:
+            print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
+        result["methods"][method] = {**summary(outcomes), "warmup_seconds": round(warm, 2)}
+    result["problems"] = [asdict(o) for o in bad]
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print(f"{len(seeds)} random planar scenarios (seeds {seeds.start}..{seeds.stop - 1}), arch {info.arch}")
+        print(f"{'method':<14}{'solved':>8}{'infeas.':>9}{'violat.':>9}{'unexpl.':>9}{'errors':>8}{'median s':>10}{'warmup s':>10}")
+        for m, r in result["methods"].items():
+            print(f"{m:<14}{r['solved_fraction']:>8.1%}{r['infeasible_fraction']:>9.1%}{r['violations']:>9}"
+                  f"{r['unexplained']:>9}{r['errors']:>8}{r['median_seconds'] or float('nan'):>10.3f}{r['warmup_seconds']:>10.1f}")
+        for o in bad:
+            print(f"  {o.kind}: seed {o.seed} {o.method}: {o.detail}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

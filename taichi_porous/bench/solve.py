@@ -1,0 +1,129 @@
+"""Poisson solve benchmark: our MGPCG against scipy CG and PyAMG on the same discretisation.
+
+Problem: ``reference.obstacle_problem(n)``, n^3 cells, boxes of kappa 1e-4 in kappa 1, a start
+ball (u = 1) and a goal ball (u = 0), tolerance 1e-6 on ``||b - A u|| / ||b||``.
+
+- ours: ``seconds`` is the median of ``repeats`` solves after a first one; ``compile_seconds``
+  is that first call's excess over the median (kernel compilation or offline-cache loading, and
+  workspace allocation).
+- scipy_cg: plain ``scipy.sparse.linalg.cg`` (no preconditioner) on the reference matrix,
+  stopped at ``rtol`` 1e-6 or after ``cg_seconds`` of wall time, whichever comes first
+  (``capped`` says which); ``relres`` is what it reached.
+- pyamg: smoothed-aggregation AMG as the preconditioner of CG (``pyamg`` default options), setup
+  plus solve.
+- bandwidth: one finest-level red-black smoothing sweep's minimal traffic (bytes read and written
+  once each, ``PoissonSolver.smoother_bytes``) over its median time, against a numpy copy of an
+  array of half that size (read + write), measured in the same run.
+All relres figures are recomputed from the reference matrix (independent of the Taichi code).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+from .. import runtime
+from ..kernels import poisson
+from . import reference
+
+TOL = 1e-6
+
+
+class _Stop(Exception):
+    pass
+
+
+def _median_seconds(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        runtime.sync()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _scipy_cg(system, seconds_cap: float) -> dict:
+    import scipy.sparse.linalg as spla
+
+    state = {"x": None, "it": 0}
+    deadline = time.perf_counter() + seconds_cap
+
+    def callback(xk):
+        state["x"], state["it"] = xk, state["it"] + 1
+        if time.perf_counter() > deadline:
+            raise _Stop
+
+    t0 = time.perf_counter()
+    capped = False
+    try:
+        x, _ = spla.cg(system.A, system.b, rtol=TOL, maxiter=10**7, callback=callback)
+    except _Stop:
+        x, capped = state["x"], True
+    seconds = time.perf_counter() - t0
+    rel = float(np.linalg.norm(system.b - system.A @ x) / np.linalg.norm(system.b))
+    return {"seconds": seconds, "relres": rel, "iterations": state["it"], "capped": capped}
+
+
+def _pyamg(system) -> dict:
+    import pyamg
+
+    t0 = time.perf_counter()
+    ml = pyamg.smoothed_aggregation_solver(system.A.tocsr())
+    setup = time.perf_counter() - t0
+    residuals: list = []
+    x = ml.solve(system.b, tol=TOL, accel="cg", maxiter=500, residuals=residuals)
+    seconds = time.perf_counter() - t0
+    rel = float(np.linalg.norm(system.b - system.A @ x) / np.linalg.norm(system.b))
+    return {"seconds": seconds, "relres": rel, "setup_seconds": setup, "iterations": len(residuals) - 1,
+            "method": "smoothed_aggregation_solver + CG"}
+
+
+def _bandwidth(solver: poisson.PoissonSolver, repeats: int) -> dict:
+    solver.smoother_sweep()  # warm-up (and compile)
+    sweep = _median_seconds(solver.smoother_sweep, max(repeats, 5))
+    nbytes = solver.smoother_bytes
+    src = np.ones(nbytes // 8, np.float32)
+    dst = np.empty_like(src)
+    copy = _median_seconds(lambda: np.copyto(dst, src), max(repeats, 5))
+    smoother_gbs = nbytes / sweep / 1e9
+    copy_gbs = 2 * src.nbytes / copy / 1e9
+    return {"smoother_gbs": smoother_gbs, "copy_gbs": copy_gbs, "fraction": smoother_gbs / copy_gbs,
+            "sweep_seconds": sweep, "bytes_per_sweep": nbytes}
+
+
+def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0) -> dict:
+    """Benchmark on n^3 cells; returns the figures described in the module docstring."""
+    info = runtime.ensure()
+    grid, kappa, dirichlet = reference.obstacle_problem(n)
+    solver = poisson.solver_for(grid)
+    t0 = time.perf_counter()
+    first = solver.solve(kappa, dirichlet, method="mgpcg", tol=TOL)
+    first_seconds = time.perf_counter() - t0
+    results = []
+    seconds = _median_seconds(lambda: results.append(solver.solve(kappa, dirichlet, method="mgpcg", tol=TOL)),
+                              repeats)
+    last = results[-1] if results else first
+    system = reference.assemble_dirichlet(grid, kappa, dirichlet)
+    ours = {"solver": "mgpcg", "seconds": seconds, "compile_seconds": max(first_seconds - seconds, 0.0),
+            "iterations": last.iterations, "relres": system.relres(last.u), "relres_solver": last.relres}
+    bandwidth = _bandwidth(solver, repeats)
+    return {"n": n, "cells": grid.cells, "arch": info.arch, "threads": info.threads, "precision": info.precision,
+            "ours": ours, "scipy_cg": _scipy_cg(system, cg_seconds), "pyamg": _pyamg(system),
+            "bandwidth": bandwidth}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=128, help="cells per axis")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--cg-seconds", type=float, default=120.0, help="wall-time cap of scipy CG")
+    args = parser.parse_args(argv)
+    print(json.dumps(run(args.n, args.repeats, args.cg_seconds), indent=2))
+
+
+if __name__ == "__main__":
+    main()

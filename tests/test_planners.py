@@ -1,0 +1,126 @@
+"""The planners on the shipped scenarios: every plan called solved passes the independent verifier;
+the guarantees each planner states hold; infeasibility is reported with the paper's Theorem 2
+condition."""
+import json
+
+import numpy as np
+import pytest
+
+from taichi_porous import scenario, verify
+from taichi_porous.cli import _planner_options, run_plan
+from taichi_porous.io import plan as plan_io
+from taichi_porous.planning import centralized
+
+from conftest import SCENARIOS
+
+
+def _plan(name, method, update_interval=None, **kw):
+    s = scenario.load(SCENARIOS / f"{name}.toml")
+    p, report, _ = run_plan(s, method, _planner_options(64, update_interval, 0.1), None, **kw)
+    return s, p, report
+
+
+@pytest.fixture(scope="module")
+def fig6():
+    return {m: _plan("paper-fig6", m, 1.0 if m == "decentralized" else None)
+            for m in ("decentralized", "sequential", "centralized")}
+
+
+@pytest.mark.parametrize("method", ["decentralized", "sequential", "centralized"])
+def test_fig6_every_method_solves_and_verifies(fig6, method):
+    s, p, report = fig6[method]
+    assert p.status == "solved", p.failures
+    assert report.ok, verify.format_report(report)
+    # the plan file round-trips and verifies again from disk
+    doc = json.loads(json.dumps(p.to_dict()))
+    assert verify.verify(s, doc).ok
+    sep = report.check("separation").worst
+    assert sep >= s.separation
+
+
+def test_fig6_costs_order(fig6):
+    """Centralized <= sequential <= decentralized in total length, within 2% (the paper's order:
+    more information, shorter paths). A margin because all three use the same discrete families."""
+    length = {m: fig6[m][1].metrics["total_length"] for m in fig6}
+    assert length["centralized"] <= length["sequential"] * 1.02
+    assert length["sequential"] <= length["decentralized"] * 1.02
+
+
+def test_decentralized_without_updates_reports_theorem2_condition():
+    """A single prediction-set computation is too conservative for the paper's Fig. 6 crossing
+    (as the paper reports for its 8-agent case): infeasible, with the covered slab named."""
+    s, p, report = _plan("paper-fig6", "decentralized", None)
+    assert p.status == "infeasible"
+    reasons = " ".join(f["reason"] for f in p.failures)
+    assert "covered by the others'" in reasons and "t=" in reasons
+
+
+def test_fig11_pair_behaviour():
+    """Fig. 11: the two paths cross where both agents arrive at the same time at any admissible
+    speed. Without updates the prediction sets cover each other; we test exactly that (and record
+    the outcome with 1 s updates, which does not resolve it in this implementation either)."""
+    s, p, _ = _plan("paper-fig11", "decentralized", None)
+    assert p.status == "infeasible"
+    assert any("covered" in f["reason"] for f in p.failures)
+
+
+def test_emergency_landing_experiment():
+    """Paper section 10: uav2 is told at t = 4 s to land within 7 s; it hovers to turn, descends
+    to the ground below it; the others replan; the verifier checks the changed goal and deadline."""
+    s, p, report = _plan("paper-experiment", "decentralized", None)
+    assert p.status == "solved", p.failures
+    assert report.ok, verify.format_report(report)
+    lander = p.agent("uav2")
+    t = p.time
+    ev = s.events[0]
+    at = int(round(ev.at / s.time_step))
+    assert lander.positions[-1, 2] == pytest.approx(s.domain.min[2])
+    assert np.allclose(lander.positions[-1, :2], lander.positions[at, :2])
+    assert lander.arrived_at <= ev.at + ev.within
+
+
+def test_centralized_head_on_pair_converges():
+    doc = {"version": 1, "name": "head-on", "separation": 0.3, "time_step": 0.1,
+           "domain": {"min": [-2, -1, 0], "max": [2, 1, 0], "cells": [96, 48, 1]},
+           "agents": [{"id": "a", "start": [-1.6, 0, 0], "goal": [1.6, 0, 0], "arrival_time": 12,
+                       "v_min": 0.4, "v_max": 1.0, "omega_max": 1.5},
+                      {"id": "b", "start": [1.6, 0.05, 0], "goal": [-1.6, 0.05, 0], "arrival_time": 12,
+                       "v_min": 0.4, "v_max": 1.0, "omega_max": 1.5}]}
+    s = scenario.from_dict(doc)
+    p, report, _ = run_plan(s, "centralized", _planner_options(64, None, 0.1), None)
+    assert p.status == "solved", p.failures
+    assert report.ok
+    sweeps = p.metrics["conflicts_per_sweep"]
+    assert len(sweeps) <= 4 and sweeps[-1] == 0
+
+
+def test_sequential_priority_order_is_respected():
+    s = scenario.load(SCENARIOS / "paper-fig6.toml")
+    order = ["blue", "green", "red"]
+    p, report, _ = run_plan(s, "sequential", _planner_options(64, None, 0.1), None, priority_order=order)
+    assert report.ok
+    # the top-priority agent flies its unconstrained best: the same as when planned alone
+    alone = scenario.from_dict({**_doc(s), "agents": [_agent_doc(s.agent("blue"))]})
+    q, _, _ = run_plan(alone, "sequential", _planner_options(64, None, 0.1), None)
+    assert np.allclose(p.agent("blue").positions, q.agent("blue").positions, equal_nan=True)
+
+
+def _agent_doc(a):
+    return {"id": a.id, "start": list(a.start), "goal": list(a.goal), "arrival_time": a.arrival_time,
+            "v_min": a.v_min, "v_max": a.v_max, "omega_max": a.omega_max}
+
+
+def _doc(s):
+    return {"version": 1, "name": s.name, "separation": s.separation, "obstacle_clearance": s.obstacle_clearance,
+            "time_step": s.time_step, "domain": {"min": list(s.domain.min), "max": list(s.domain.max),
+                                                 "cells": list(s.domain.cells)}}
+
+
+def test_plan_written_atomically_and_readable(tmp_path, fig6):
+    s, p, _ = fig6["sequential"]
+    out = tmp_path / "plan.json"
+    plan_io.write(p, out)
+    back = plan_io.read(out)
+    assert back.status == "solved"
+    assert np.allclose(back.agent("red").positions, p.agent("red").positions, atol=1e-8, equal_nan=True)
+    assert not list(tmp_path.glob(".*.part"))

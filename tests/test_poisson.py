@@ -1,0 +1,153 @@
+"""Poisson solver: second-order accuracy, agreement with an independent scipy assembly, grid-
+independent multigrid convergence, the maximum principle, planar grids, errors."""
+import numpy as np
+import pytest
+
+from taichi_porous.bench import reference as ref
+from taichi_porous.errors import SolverError
+from taichi_porous.grid import Grid
+from taichi_porous.kernels import poisson
+
+METHODS = ("mgpcg", "mg", "sor", "jacobi")
+
+
+def _manufactured(n: int, planar: bool, scale: float = 3.0):
+    """kappa = exp(a.x) and u = sum_m exp(l_m.x) with l_m.(l_m + a) = 0, so that
+    div(kappa grad u) = kappa (lap u + a.grad u) = 0 exactly. Dirichlet data: the exact u in the
+    outermost layer of cells (the API's general form, solve_fixed); anisotropic spacing."""
+    dim = 2 if planar else 3
+    extent = np.array([1.0, 0.7, 0.45])
+    shape = (n, n, 1) if planar else (n, n, n)
+    spacing = tuple(extent[:dim] / n) + ((1.0,) if planar else ())
+    grid = Grid((0.0, 0.0, 0.0), spacing, shape)
+    x = grid.centers()[..., :dim]
+    a = scale * np.array([0.8, -0.6, 0.5])[:dim]
+    u = np.zeros(shape)
+    for axis in range(dim):  # l = -a/2 + |a|/2 e_axis lies on the sphere l.(l + a) = 0
+        lam = -a / 2 + np.linalg.norm(a) / 2 * np.eye(dim)[axis]
+        assert abs(lam @ (lam + a)) < 1e-12
+        u += np.exp(x @ lam)
+    kappa = np.exp(x @ a)
+    fixed = np.zeros(shape, bool)
+    for axis in range(dim):
+        sl = [slice(None)] * 3
+        sl[axis] = 0
+        fixed[tuple(sl)] = True
+        sl[axis] = -1
+        fixed[tuple(sl)] = True
+    return grid, kappa, fixed, u
+
+
+@pytest.mark.parametrize("planar,sizes", [(True, (16, 32, 64)), (False, (16, 32, 64))])
+def test_second_order_with_anisotropic_spacing(planar, sizes):
+    errors = []
+    for n in sizes:
+        grid, kappa, fixed, exact = _manufactured(n, planar)
+        assert len(set(grid.spacing[: grid.ndim])) == grid.ndim  # hx != hy (!= hz)
+        res = poisson.solver_for(grid).solve_fixed(kappa, fixed, exact, tol=1e-11)
+        assert res.relres <= 1e-11
+        errors.append(np.abs(res.u - exact)[~fixed].max())
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    assert np.all(ratios >= 3.5), (errors, ratios)
+
+
+@pytest.fixture(scope="module")
+def contrast24():
+    # larger Dirichlet balls than the benchmark's keep Jacobi's iteration count testable
+    grid, kappa, dirichlet = ref.obstacle_problem(24, contrast=1e4, ball_radius=0.15)
+    assert kappa.min() == pytest.approx(1e-4)
+    system = ref.assemble_dirichlet(grid, kappa, dirichlet)
+    return grid, kappa, dirichlet, system, ref.spsolve(system)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_solver_agrees_with_spsolve(contrast24, method):
+    grid, kappa, dirichlet, system, u_ref = contrast24
+    res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-9, max_iter=60000)
+    assert res.method == method and res.relres <= 1e-9
+    assert system.relres(res.u) == pytest.approx(res.relres, rel=1e-3, abs=1e-11)  # same operator
+    assert np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-5
+    assert len(res.residual_history) == res.iterations + 1
+    assert res.residual_history[0] == pytest.approx(1.0)  # x0 = 0: the residual is b
+    assert res.u.dtype == np.float64 and res.u.shape == grid.shape
+    np.testing.assert_array_equal(res.u[dirichlet == 1], 1.0)
+    np.testing.assert_array_equal(res.u[dirichlet == 2], 0.0)
+
+
+@pytest.mark.parametrize("method", ["mgpcg", "mg"])
+def test_multigrid_iterations_are_grid_independent(method):
+    counts = []
+    for n in (128, 64, 32):  # largest first: the shared workspace is sized (and compiled) once
+        grid, kappa, dirichlet = ref.obstacle_problem(n, contrast=1e4)
+        res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-6)
+        assert res.relres <= 1e-6
+        counts.append(res.iterations)
+    assert max(counts) <= 15, counts
+    assert max(counts) - min(counts) <= 3, counts
+
+
+def test_maximum_principle_and_symmetric_flux():
+    grid, kappa, dirichlet = ref.obstacle_problem(32, contrast=1e4)
+    tol = 1e-8
+    for method in ("mgpcg", "mg"):
+        u = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=tol).u
+        assert u.min() >= -1e-6 and u.max() <= 1 + 1e-6
+    # swapping start and goal mirrors the potential: u' = 1 - u (linearity, exact uniqueness)
+    swapped = np.where(dirichlet == 1, 2, np.where(dirichlet == 2, 1, 0)).astype(np.int8)
+    v = poisson.solver_for(grid).solve(kappa, swapped, tol=tol).u
+    np.testing.assert_allclose(u + v, 1.0, atol=1e-5)
+
+
+def test_planar_grid_agrees_with_spsolve():
+    grid, kappa, dirichlet = ref.obstacle_problem(96, planar=True, contrast=1e4)
+    assert grid.planar
+    u_ref = ref.spsolve(ref.assemble_dirichlet(grid, kappa, dirichlet))
+    for method in ("mgpcg", "mg"):
+        res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-9)
+        assert res.iterations <= 15
+        assert np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-6
+
+
+def test_odd_sizes_and_warm_start():
+    grid = Grid((0.0, 0.0, 0.0), (0.1, 0.13, 0.07), (23, 17, 9))
+    rng = np.random.default_rng(1)
+    kappa = np.exp(rng.normal(size=grid.shape))
+    dirichlet = np.zeros(grid.shape, np.int8)
+    dirichlet[2:4, 3:5, 1:3] = 1
+    dirichlet[-3:, -4:, -2:] = 2
+    solver = poisson.solver_for(grid)
+    first = solver.solve(kappa, dirichlet, tol=1e-10)
+    u_ref = ref.spsolve(ref.assemble_dirichlet(grid, kappa, dirichlet))
+    # the stored conductances are float32: agreement to ~1e-7 relative, not 1e-10
+    assert np.linalg.norm(first.u - u_ref) / np.linalg.norm(u_ref) <= 1e-6
+    warm = solver.solve(kappa, dirichlet, tol=1e-8, x0=first.u)
+    assert warm.iterations == 0 and warm.residual_history[0] <= 1e-8
+    assert poisson.solver_for(grid) is solver
+
+
+def test_divergence_raises_with_history():
+    grid, kappa, dirichlet = ref.obstacle_problem(12, contrast=1e4)
+    solver = poisson.PoissonSolver(grid)
+    solver.sor_omega = 2.5  # outside (0, 2): SOR diverges
+    with pytest.raises(SolverError) as info:
+        solver.solve(kappa, dirichlet, method="sor", tol=1e-8)
+    history = info.value.residual_history
+    assert history[-1] > 1e3 * history[0]
+
+
+def test_input_validation():
+    grid, kappa, dirichlet = ref.obstacle_problem(8)
+    solver = poisson.solver_for(grid)
+    with pytest.raises(ValueError, match="method"):
+        solver.solve(kappa, dirichlet, method="gauss")
+    with pytest.raises(ValueError, match="kappa"):
+        solver.solve(np.where(dirichlet == 0, 0.0, 1.0), dirichlet)
+    with pytest.raises(ValueError, match="shape"):
+        solver.solve(kappa[:-1], dirichlet[:-1])
+    with pytest.raises(ValueError, match="Dirichlet"):
+        solver.solve(kappa, np.zeros_like(dirichlet))
+    with pytest.raises(ValueError, match="codes"):
+        solver.solve(kappa, dirichlet * 2)
+    only_goal = np.where(dirichlet == 1, 0, dirichlet).astype(np.int8)
+    res = solver.solve(kappa, only_goal)  # b = 0: the solution is 0
+    assert res.iterations == 0 and not res.u.any()
