@@ -69,8 +69,10 @@ def test_dedupe_drops_near_copies_keeps_shortest():
 
 
 def test_turn_onto_leaves_on_heading_and_respects_radius():
-    v = paths.resample(_zigzag(c=3), 200)
-    h = np.array([0.0, 1.0, 0.0])  # 90 degrees off the paths' direction
+    x = np.linspace(0, 4, 200)
+    v = np.stack([np.stack([x, a * np.sin(x), 0 * x], -1) for a in (0.1, 0.2, -0.2)])  # smooth, like streamlines
+    v = paths.resample(v, 200)
+    h = np.array([np.cos(1.0), np.sin(1.0), 0.0])  # 57 degrees off the paths' initial direction
     out, ok = paths.turn_onto(v, h, 0.5)
     assert ok.all()
     assert np.allclose(out[:, 0], v[:, 0]) and np.allclose(out[:, -1], v[:, -1])

@@ -204,30 +204,33 @@ def _check(forbidden, count, arc_step, node_times, slab_of_step, v_min, v_max):
     slab = np.ascontiguousarray(slab_of_step, dtype=np.int32)
     if slab.shape != (tau.size - 1,) or ((slab < 0) | (slab >= k)).any():
         raise ValueError(f"slab_of_step: expected shape ({tau.size - 1},) with entries in [0, {k - 1}]")
-    if not (0.0 <= v_min <= v_max and v_max > 0 and np.isfinite(v_max)):
+    v_min = np.broadcast_to(np.asarray(v_min, dtype=np.float64), (c,))
+    v_max = np.broadcast_to(np.asarray(v_max, dtype=np.float64), (c,))
+    if not ((0.0 <= v_min) & (v_min <= v_max) & (v_max > 0) & np.isfinite(v_max)).all():
         raise ValueError(f"speeds: need 0 <= v_min <= v_max, v_max > 0 finite; got {v_min}, {v_max}")
-    return forb, cnt, ds, tau, slab
+    return forb, cnt, ds, tau, slab, v_min, v_max
 
 
-def speed_profiles(forbidden, count, arc_step, node_times, slab_of_step, v_min: float, v_max: float,
+def speed_profiles(forbidden, count, arc_step, node_times, slab_of_step, v_min, v_max,
                    hold: bool) -> SpeedProfiles:
     """Earliest-arrival lattice speed profile of every candidate (see the module docstring).
 
     forbidden: (C, K, P) bool, True where vertex v of candidate c is forbidden in slab k;
     count: (C,) int vertices used (>= 2); arc_step: (C,) vertex spacing (m);
-    node_times: (M+1,) s; slab_of_step: (M,) int slab of each step; v_min, v_max: m/s;
+    node_times: (M+1,) s; slab_of_step: (M,) int slab of each step; v_min, v_max: m/s, scalars or
+    (C,) per candidate (vertex-index speeds, i.e. in units of arc_step per second x arc_step);
     hold: the flyer stays at its goal after arrival (goal must stay free to slab K-1).
     """
-    v_min, v_max = float(v_min), float(v_max)
-    forb, cnt, ds, tau, slab = _check(forbidden, count, arc_step, node_times, slab_of_step, v_min, v_max)
+    forb, cnt, ds, tau, slab, v_min, v_max = _check(forbidden, count, arc_step, node_times, slab_of_step,
+                                                    v_min, v_max)
     runtime.ensure()
     n_cand, n_slab, _ = forb.shape
     steps = tau.size - 1
     goal = cnt - 1
     dt = np.diff(tau)
     # Admissible vertex advance per ordinary step, in whole vertices.
-    amin = np.ceil(v_min * dt[None, :] / ds[:, None] - _EPS)
-    amax = np.floor(v_max * dt[None, :] / ds[:, None] + _EPS)
+    amin = np.ceil(v_min[:, None] * dt[None, :] / ds[:, None] - _EPS)
+    amax = np.floor(v_max[:, None] * dt[None, :] / ds[:, None] + _EPS)
     amin = np.minimum(amin, (goal + 1)[:, None]).astype(np.int32)
     amax = np.minimum(amax, goal[:, None]).astype(np.int32)
     rows = np.arange(n_cand)
@@ -252,7 +255,7 @@ def speed_profiles(forbidden, count, arc_step, node_times, slab_of_step, v_min: 
     if feasible.any():
         m = arrive[feasible]
         left = (goal[feasible] - node[feasible, m]) * ds[feasible]
-        v_arr = np.maximum(v_min, left / dt[m])
+        v_arr = np.maximum(v_min[feasible], left / dt[m])
         arrival_time[feasible] = np.minimum(tau[m] + left / v_arr, tau[m + 1])
     return SpeedProfiles(feasible, arrival_time, node, arrive, blocked)
 
