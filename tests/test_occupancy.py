@@ -208,3 +208,27 @@ def test_rejects_bad_shapes():
         occ.mark(verts, count, arc, windows, -1.0)
     with pytest.raises(ValueError):
         occ.forbidden(verts, count + 100, own=True)
+
+
+def test_occupied_fraction_matches_numpy():
+    from taichi_porous.grid import Grid
+    from taichi_porous.kernels.occupancy import Occupancy
+
+    g = Grid.from_bounds([0, 0, 0], [2, 2, 1], cells=[12, 10, 4])
+    occ = Occupancy(g, 6)
+    occ.reset()
+    rng = np.random.default_rng(3)
+    verts = rng.uniform([0.2, 0.2, 0.2], [1.8, 1.8, 0.8], (2, 5, 3)).astype(np.float32)
+    arc = np.tile(np.arange(5, dtype=np.float32) * 0.3, (2, 1))
+    win = np.tile(np.array([[0.0, 0.6], [0.3, 1.2], [1.0, 0.0], [0.0, 1.2], [0.9, 1.2], [1.5, 0.0]], np.float32), (2, 1, 1))
+    occ.mark(verts, np.array([5, 5], np.int32), arc, win, 0.2)
+    occ.add_scratch(+1)
+    occ.mark(verts[::-1].copy(), np.array([5, 5], np.int32), arc, win[:, ::-1].copy(), 0.3)
+    occ.add_scratch(+1)
+    count = occ.count_numpy()
+    for first, last in ((0, 6), (1, 4), (5, 6)):
+        want = (count[first:last] > 0).mean(axis=0)
+        assert np.allclose(occ.occupied_fraction(first, last), want)
+    scratch = occ.scratch_numpy()
+    want = ((count - scratch)[0:6] > 0).mean(axis=0)
+    assert np.allclose(occ.occupied_fraction(0, 6, minus_scratch=True), want)

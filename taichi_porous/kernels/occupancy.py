@@ -122,6 +122,25 @@ class Occupancy:
             self._clear(*box)
         self._empty_box()
 
+    def occupied_fraction(self, first: int, last: int, minus_scratch: bool = False) -> np.ndarray:
+        """(nx, ny, nz) float32: the fraction of slabs [first, last) in which a cell is held by the
+        count grid (minus the scratch when asked), in one kernel over the cells."""
+        first = max(0, min(int(first), self.slabs - 1))
+        last = max(first + 1, min(int(last), self.slabs))
+        out = np.zeros(self.grid.shape, np.float32)
+        self._fraction(first, last, 1 if minus_scratch else 0, out)
+        return out
+
+    @ti.kernel
+    def _fraction(self, k0: ti.i32, k1: ti.i32, minus: ti.i32, out: ti.types.ndarray(dtype=ti.f32, ndim=3)):
+        for i, j, l in ti.ndrange(*self.grid.shape):
+            held = 0
+            for k in range(k0, k1):
+                c = ti.cast(self.count[k, i, j, l], ti.i32) - minus * ti.cast(self.scratch[k, i, j, l], ti.i32)
+                if c > 0:
+                    held += 1
+            out[i, j, l] = held / ti.cast(k1 - k0, ti.f32)
+
     def scratch_numpy(self) -> np.ndarray:
         """(K, nx, ny, nz) bool: the scratch."""
         return self.scratch.to_numpy().astype(bool)

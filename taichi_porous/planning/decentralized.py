@@ -34,9 +34,7 @@ def _shared_family(ctx, agent, state, risk=None):
 def _others_risk(ctx, first_slab: int, last_slab: int, gain: float) -> np.ndarray:
     """Risk (nx, ny, nz) in [0, 1]: the fraction of slabs [first, last) in which the count grid
     (the others' prediction sets: the caller has taken the agent's own out) holds a cell, x gain."""
-    sl = slice(first_slab, max(last_slab, first_slab + 1))
-    others = ctx.occupancy.count_numpy()[sl]
-    frac = (others > 0).mean(axis=0)
+    frac = ctx.occupancy.occupied_fraction(first_slab, last_slab)
     return np.clip(gain * frac, 0.0, 1.0).astype(np.float32)
 
 
