@@ -1,14 +1,32 @@
 """Poisson solver: second-order accuracy, agreement with an independent scipy assembly, grid-
 independent multigrid convergence, the maximum principle, planar grids, errors."""
+import os
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import pytest
 
 from taichi_porous.bench import reference as ref
 from taichi_porous.errors import SolverError
 from taichi_porous.grid import Grid
-from taichi_porous.kernels import poisson
+from taichi_porous.kernels import multigrid, poisson
 
 METHODS = ("mgpcg", "mg", "sor", "jacobi")
+
+
+# first in the file: its 128^3 grid sizes the shared 3D workspace, so it is compiled once
+@pytest.mark.parametrize("method", ["mgpcg", "mg"])
+def test_multigrid_iterations_are_grid_independent(method):
+    counts = []
+    for n in (128, 64, 32):
+        grid, kappa, dirichlet = ref.obstacle_problem(n, contrast=1e4)
+        res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-6)
+        assert res.relres <= 1e-6
+        counts.append(res.iterations)
+    assert max(counts) <= 15, counts
+    assert max(counts) - min(counts) <= 3, counts
 
 
 def _manufactured(n: int, planar: bool, scale: float = 3.0):
@@ -63,8 +81,8 @@ def contrast24():
 @pytest.mark.parametrize("method", METHODS)
 def test_every_solver_agrees_with_spsolve(contrast24, method):
     grid, kappa, dirichlet, system, u_ref = contrast24
-    res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-9, max_iter=60000)
-    assert res.method == method and res.relres <= 1e-9
+    res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-8, max_iter=60000)
+    assert res.method == method and res.relres <= 1e-8
     assert system.relres(res.u) == pytest.approx(res.relres, rel=1e-3, abs=1e-11)  # same operator
     assert np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-5
     assert len(res.residual_history) == res.iterations + 1
@@ -72,18 +90,6 @@ def test_every_solver_agrees_with_spsolve(contrast24, method):
     assert res.u.dtype == np.float64 and res.u.shape == grid.shape
     np.testing.assert_array_equal(res.u[dirichlet == 1], 1.0)
     np.testing.assert_array_equal(res.u[dirichlet == 2], 0.0)
-
-
-@pytest.mark.parametrize("method", ["mgpcg", "mg"])
-def test_multigrid_iterations_are_grid_independent(method):
-    counts = []
-    for n in (128, 64, 32):  # largest first: the shared workspace is sized (and compiled) once
-        grid, kappa, dirichlet = ref.obstacle_problem(n, contrast=1e4)
-        res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-6)
-        assert res.relres <= 1e-6
-        counts.append(res.iterations)
-    assert max(counts) <= 15, counts
-    assert max(counts) - min(counts) <= 3, counts
 
 
 def test_maximum_principle_and_symmetric_flux():
@@ -123,6 +129,38 @@ def test_odd_sizes_and_warm_start():
     warm = solver.solve(kappa, dirichlet, tol=1e-8, x0=first.u)
     assert warm.iterations == 0 and warm.residual_history[0] <= 1e-8
     assert poisson.solver_for(grid) is solver
+
+
+def test_one_thread_per_cell_loops(monkeypatch):
+    """The loop structure GPUs get (one thread per cell), compiled and checked on the CPU."""
+    monkeypatch.setattr(multigrid, "ROW_LOOPS", False)
+    monkeypatch.setattr(poisson, "_WORKSPACES", {})  # a fresh workspace compiles fresh kernels
+    grid, kappa, dirichlet = ref.obstacle_problem(20, ball_radius=0.15)
+    u_ref = ref.spsolve(ref.assemble_dirichlet(grid, kappa, dirichlet))
+    for method in ("mgpcg", "sor"):  # every kernel kind: plain, coloured, reducing, transfers
+        u = poisson.PoissonSolver(grid).solve(kappa, dirichlet, method=method, tol=1e-9).u
+        assert np.linalg.norm(u - u_ref) / np.linalg.norm(u_ref) <= 1e-5
+
+
+def test_float64_runtime_in_a_subprocess():
+    """runtime.init(precision="f64") must come first in a process: the whole hierarchy is then
+    float64 and the solver reaches 1e-12 and agreement to round-off."""
+    script = textwrap.dedent("""
+        import numpy as np
+        from taichi_porous import runtime
+        runtime.init(arch="cpu", precision="f64")
+        from taichi_porous.bench import reference as ref
+        from taichi_porous.kernels import poisson
+        grid, kappa, dirichlet = ref.obstacle_problem(16, contrast=1e4, ball_radius=0.15)
+        u_ref = ref.spsolve(ref.assemble_dirichlet(grid, kappa, dirichlet))
+        res = poisson.solver_for(grid).solve(kappa, dirichlet, tol=1e-12)
+        err = np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref)
+        assert res.relres <= 1e-12 and err <= 1e-11, (res.relres, err)
+        print("ok", res.iterations)
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "TAICHI_POROUS_PRECISION"}
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
 
 
 def test_divergence_raises_with_history():

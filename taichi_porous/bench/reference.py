@@ -88,7 +88,8 @@ def spsolve(system: System) -> np.ndarray:
 def obstacle_problem(n: int, planar: bool = False, contrast: float = 1e4, ball_radius: float = 0.06):
     """The benchmark's medium on the unit cube (square when planar), n cells per axis: a few boxes
     of kappa 1/contrast in kappa 1, a start ball (code 1) and a goal ball (code 2) of radius
-    ``ball_radius`` (at least their centres' cells) between them. Returns (grid, kappa float64 (nx, ny, nz), dirichlet int8 (nx, ny, nz))."""
+    ``ball_radius`` (at least their centres' cells) between them.
+    Returns (grid, kappa float64 (nx, ny, nz), dirichlet int8 (nx, ny, nz))."""
     shape = (n, n, 1) if planar else (n, n, n)
     grid = Grid((0.0, 0.0, 0.0), (1.0 / n, 1.0 / n, 1.0 if planar else 1.0 / n), shape)
     c = grid.centers()

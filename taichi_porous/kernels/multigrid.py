@@ -2,15 +2,16 @@
 
 Storage. Every quantity of every level lives in one flat Taichi field (one per quantity), level
 ``l`` at ``Layout.offset``, its cells padded by one ghost layer on each side of every axis (x, y
-only when planar). Kernels take a level's geometry as a runtime vector, so one compiled kernel
-serves all levels; ghosts hold zero and their face conductances are zero, so stencils need no
-boundary branches (no-flux walls).
+only when planar). Kernels read a level's geometry at run time (from a small field), so one
+compiled kernel serves every level of every grid that fits the capacity; ghosts hold zero and
+their face conductances are zero, so stencils need no boundary branches (no-flux walls).
 
 Operator (flux form). ``c_a[cell]`` is the conductance of the face between ``cell`` and its +a
 neighbour (``kappa_face * area / distance``, times one constant); it is zero at walls and at every
 face of a Dirichlet cell: a free cell's faces to Dirichlet cells are summed into its ``sink``
 instead, so ``(A e)_c = sum_faces G (e_c - e_nb) + sink_c e_c`` and Dirichlet cells (``mask`` != 0)
-are decoupled, their correction 0.
+are decoupled, their correction 0. A Dirichlet cell's own sink is 1 and its right-hand side 0, so
+relaxation keeps its correction at 0 without reading the mask.
 
 Coarsening. Each axis with more than one cell is halved, rounded up. A coarse face conductance
 is half the sum of the fine conductances it covers (the fine face kappas averaged over the coarse
@@ -23,11 +24,12 @@ Cycle. Transfers are piecewise constant (restriction sums the children's residua
 injects, ``R = P^T``): unlike (tri)linear interpolation they never smear a correction across a
 kappa jump of 1e4, which made linear-interpolation cycles diverge on obstacle problems. They make
 the V-cycle's rate degrade with depth, so the default is the W-cycle (``gamma = 2``), which in 3D
-costs barely more (each coarser level has 1/8 of the cells) and converges independently of the grid
-size. The smoother is red-black Gauss-Seidel (``nu`` sweeps red-then-black before the coarse
-correction, black-then-red after it); the coarsest level (at most 4 cells per axis) gets symmetric
-lexicographic Gauss-Seidel sweeps from zero. So the cycle is a symmetric operator and can
-precondition CG.
+costs barely more (each coarser level has 1/8 of the cells) and converges independently of the
+grid size; levels under ``w_min_cells`` are visited once (V), which saves kernel launches and does
+not change the iteration counts. The smoother is red-black Gauss-Seidel (``nu`` sweeps red-then-
+black before the coarse correction, black-then-red after it); the coarsest level (at most 4 cells
+per axis) gets symmetric lexicographic Gauss-Seidel sweeps from zero. So the cycle is a symmetric
+operator and can precondition CG.
 
 Loops. On CPUs a thread walks a row of the last grid axis (contiguous in memory, no index
 division per cell); on GPUs one thread per cell.
@@ -47,8 +49,13 @@ _OFFSETS = {2: tuple((i, j, 0) for i in (0, 1) for j in (0, 1)),
             3: tuple((i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1))}
 
 
+ROW_LOOPS = None  # None: rows on CPU backends, cells elsewhere; True/False forces (tests)
+
+
 def _row_loops() -> bool:
-    """True on CPU backends, where a thread handles a contiguous row (read at compile time)."""
+    """True where a thread handles a contiguous row (read when a kernel compiles)."""
+    if ROW_LOOPS is not None:
+        return bool(ROW_LOOPS)
     return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
 
 
@@ -154,8 +161,9 @@ class Hierarchy:
     are written by the owner (the Poisson solver); ``setup()`` builds the coarse levels, ``cycle()``
     overwrites level 0's ``e`` with one cycle's approximation of ``A^-1 r``. Attributes: ``nu``
     smoothing sweeps before and after the coarse correction, ``gamma`` coarse cycles per level
-    (1: V, 2: W), ``omega`` smoother relaxation, ``coarse_sweeps`` symmetric Gauss-Seidel sweeps on
-    the coarsest level."""
+    (1: V, 2: W) for coarse levels of at least ``w_min_cells`` cells (smaller ones are visited once:
+    their launches would cost more than their work, and convergence does not change), ``omega``
+    smoother relaxation, ``coarse_sweeps`` symmetric Gauss-Seidel sweeps on the coarsest level."""
 
     MAX_LEVELS = 32
 
@@ -167,6 +175,7 @@ class Hierarchy:
         self.capacity = int(capacity)
         self.levels: list[Layout] = []
         self.nu, self.gamma, self.omega, self.coarse_sweeps = 2, 2, 1.0, 40
+        self.w_min_cells = 1024
 
         def make(dtype):
             f = ti.field(dtype)
@@ -208,8 +217,7 @@ class Hierarchy:
 
     @ti.func
     def strides(self, g):
-        """Flat-index offsets of the +x, +y, +z neighbours; the last axis is contiguous (a compile
-        time 1, which lets the compiler merge the neighbour loads)."""
+        """Flat-index offsets of the +x, +y, +z neighbours (the last axis is contiguous)."""
         sx, sy, sz = g[4], g[5], 1
         if ti.static(self.dim == 2):
             sy = 1
@@ -246,15 +254,14 @@ class Hierarchy:
 
     @ti.func
     def _relax(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), omega):
-        if self.mask[c] == 0:
-            s, d = self.apply(self.e, c, g)
-            self.e[c] = self.e[c] + omega * (self.r[c] + s) / d
+        s, d = self.apply(self.e, c, g)  # a Dirichlet cell: s = -e, d = 1, r = 0
+        self.e[c] = self.e[c] + omega * (self.r[c] + s) / d
 
     @ti.func
     def _relax_from_zero(self, I, c, g, color: ti.template(), unused_b: ti.template(), omega):
         # the first half sweep from e = 0 writes every cell: `color` relaxed, the other zeroed
         v = ti.cast(0, self.real)
-        if (I[0] + I[1] + I[2]) % 2 == color and self.mask[c] == 0:
+        if (I[0] + I[1] + I[2]) % 2 == color:
             v = omega * self.r[c] / self.diag(c, g)
         self.e[c] = v
 
@@ -298,14 +305,15 @@ class Hierarchy:
             ok, f = self._child(I, gf, d)
             if ok:
                 m = ti.min(m, ti.cast(self.mask[f] != 0, ti.i32))
-                sk += self.sink[f]
+                if self.mask[f] == 0:
+                    sk += self.sink[f]
                 # children on the +a side carry the fine faces of the coarse +a face; a coarse
                 # cell without such a child is the last along a: that face is the wall
                 for a in ti.static(range(self.dim)):
                     if ti.static(d[a] == 1):
                         faces[a] += ti.static((self.c0, self.c1, self.c2)[a])[f]
         self.mask[c] = ti.cast(m, ti.i8)
-        self.sink[c] = sk
+        self.sink[c] = sk if m == 0 else 1
         self.c0[c] = 0.5 * faces[0]
         self.c1[c] = 0.5 * faces[1]
         if ti.static(self.dim == 3):
@@ -317,21 +325,25 @@ class Hierarchy:
         for_cells(gc, -1, self.dim, self._coarsen_cell, None, None, gf)
 
     @ti.func
-    def _restrict_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gf):
-        # r_coarse = P^T (r - A e)_fine: the sum of the children's residuals
+    def _restrict_cell(self, I, c, g, red_only: ti.template(), unused_b: ti.template(), gf):
+        # r_coarse = P^T (r - A e)_fine: the sum of the children's residuals. After a Gauss-Seidel
+        # half sweep of the black cells (omega = 1) their residuals are 0 (their neighbours are
+        # red and did not change), so with red_only only the red children are evaluated.
         acc = ti.cast(0, self.real)
         if self.mask[c] == 0:
             for d in ti.static(_OFFSETS[self.dim]):
                 ok, f = self._child(I, gf, d)
+                if ti.static(red_only):
+                    ok = ok and (2 * (I[0] + I[1] + I[2]) + d[0] + d[1] + d[2]) % 2 == 0
                 if ok and self.mask[f] == 0:
                     s, diag = self.apply(self.e, f, gf)
                     acc += self.r[f] + s
         self.r[c] = acc
 
     @ti.kernel
-    def _restrict(self, fine: ti.i32):
+    def _restrict(self, fine: ti.i32, red_only: ti.template()):
         gf, gc = self.geoms[fine], self.geoms[fine + 1]
-        for_cells(gc, -1, self.dim, self._restrict_cell, None, None, gf)
+        for_cells(gc, -1, self.dim, self._restrict_cell, red_only, None, gf)
 
     @ti.func
     def _prolong_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gc):
@@ -359,10 +371,9 @@ class Hierarchy:
                 for t in range(2 * g[1] * g[2] * g[3]):
                     n = t if t < g[1] * g[2] * g[3] else 2 * g[1] * g[2] * g[3] - 1 - t
                     c = flat_index(g, n // (g[2] * g[3]), (n // g[3]) % g[2], n % g[3])
-                    if self.mask[c] == 0:
-                        s, d = self.apply(self.e, c, g)
-                        if d > 0:
-                            self.e[c] = self.e[c] + (self.r[c] + s) / d
+                    s, d = self.apply(self.e, c, g)
+                    if d > 0:
+                        self.e[c] = self.e[c] + (self.r[c] + s) / d
 
     # -- host ---------------------------------------------------------------------------------
 
@@ -380,9 +391,11 @@ class Hierarchy:
             return
         for s in range(self.nu):
             self.sweep(level, "rb", first=(from_zero and s == 0))
-        self._restrict(level)
-        # the coarsest level is solved, not iterated: one visit suffices
-        for visit in range(self.gamma if level + 2 < len(lv) else 1):
+        self._restrict(level, self.nu > 0 and self.omega == 1.0)
+        # the coarsest level is solved, not iterated: one visit suffices; levels too small to
+        # outweigh the kernel launches are visited once too
+        again = level + 2 < len(lv) and lv[level + 1].cells >= self.w_min_cells
+        for visit in range(self.gamma if again else 1):
             self.cycle(level + 1, visit == 0)
         self._prolong(level)
         for _ in range(self.nu):
@@ -390,8 +403,8 @@ class Hierarchy:
 
     def bytes_per_sweep(self, level: int = 0) -> int:
         """Bytes one full red-black sweep must move at least: e read and written, r, the
-        conductances, the sink and the mask read once each (each half sweep touches every cache
-        line, so the true traffic is up to twice this)."""
+        conductances and the sink read once each (each half sweep touches every cache line, so the
+        true traffic is up to twice this)."""
         n = self.levels[level].cells
         fb = 8 if self.real == ti.f64 else 4
-        return n * (fb * (4 + self.dim) + 1)
+        return n * fb * (4 + self.dim)

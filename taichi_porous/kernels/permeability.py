@@ -47,14 +47,15 @@ def permeability(risk: np.ndarray | None, solid: np.ndarray, kappa_solid: float 
         raise ValueError(f"need kappa_solid > 0, 0 < kappa_min <= 1, power > 0; got "
                          f"{kappa_solid}, {kappa_min}, {power}")
     out = np.empty(solid.shape, runtime.np_real())
+    solid8 = np.ascontiguousarray(solid).view(np.uint8)
     if risk is None:
         dummy = np.zeros((1, 1, 1), out.dtype)
-        _permeability(dummy, np.ascontiguousarray(solid).view(np.uint8), out, runtime.real_dtype(), False, kappa_solid, kappa_min, power)
+        _permeability(dummy, solid8, out, runtime.real_dtype(), False, kappa_solid, kappa_min, power)
         return out
     risk = np.ascontiguousarray(risk)
     if risk.shape != solid.shape or risk.dtype.kind != "f":
         raise ValueError(f"risk: expected a float array of shape {solid.shape}, got {risk.dtype} {risk.shape}")
     if not (np.isfinite(risk).all() and risk.min() >= 0.0 and risk.max() <= 1.0):
         raise ValueError("risk: expected finite values in [0, 1]")
-    _permeability(risk, np.ascontiguousarray(solid).view(np.uint8), out, runtime.real_dtype(), True, kappa_solid, kappa_min, power)
+    _permeability(risk, solid8, out, runtime.real_dtype(), True, kappa_solid, kappa_min, power)
     return out

@@ -85,7 +85,7 @@ class _Workspace:
     # -- host data in and out (once per solve; ndarrays: compiled once, any shape) -------------
 
     @ti.kernel
-    def _load(self, kappa: ti.types.ndarray(dtype=ti.f64, ndim=3), fixed: ti.types.ndarray(dtype=ti.i8, ndim=3),
+    def load(self, kappa: ti.types.ndarray(dtype=ti.f64, ndim=3), fixed: ti.types.ndarray(dtype=ti.i8, ndim=3),
               start: ti.types.ndarray(dtype=ti.f64, ndim=3), w: ti.types.vector(3, ti.f64)) -> ti.f64:
         """Level-0 conductances (faces to Dirichlet cells moved into the sink), mask, b and x;
         returns ||b||^2."""
@@ -112,7 +112,7 @@ class _Workspace:
             self.mg.c1[c] = ti.cast(faces[1], self.real)
             if ti.static(self.dim == 3):
                 self.mg.c2[c] = ti.cast(faces[2], self.real)
-            self.mg.sink[c] = ti.cast(sink, self.real)
+            self.mg.sink[c] = ti.cast(sink if free else 1.0, self.real)  # see multigrid: Dirichlet
             self.mg.mask[c] = fixed[I]
             self.b[c] = b
             self.x[c] = start[I]
@@ -120,7 +120,7 @@ class _Workspace:
         return bb
 
     @ti.kernel
-    def _extract(self, out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+    def extract(self, out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
         g = self.mg.geoms[0]
         for i, j, k in ti.ndrange(g[1], g[2], g[3]):
             out[i, j, k] = self.x[flat_index(g, i, j, k)]
@@ -289,7 +289,7 @@ class _Workspace:
     def run_mgpcg(self, bnorm, tol, max_iter, history):
         self.mg.setup()
         self._record(history, self._relres(bnorm, self.res, True), "mgpcg")
-        if history[-1] > tol:
+        if history[-1] > tol and max_iter > 0:
             self.mg.cycle()
             rz = self._dot()
             self._direction(0.0)
@@ -312,8 +312,8 @@ _WORKSPACES: dict = {}
 
 
 def _workspace(dim: int, cells: int) -> _Workspace:
-    """The process's workspace for ``dim``, replaced by a larger one (at least twice the size) when
-    a grid needs more than ``cells`` padded cells."""
+    """The process's workspace for ``dim`` with room for ``cells`` padded cells; one too small is
+    destroyed and replaced by one at least twice its size (its kernels compile anew)."""
     ws = _WORKSPACES.get(dim)
     if ws is None or ws.capacity < cells:
         capacity = max(cells, MIN_CAPACITY, 2 * ws.capacity if ws is not None else 0)
@@ -330,7 +330,8 @@ class PoissonSolver:
     Tunables (attributes): ``jacobi_omega`` (1: optimal for this two-colourable stencil),
     ``sor_omega`` (None: ``_Workspace.sor_omega_estimate``), and for multigrid ``mg_nu`` (smoothing
     sweeps before and after each coarse correction, 2), ``mg_gamma`` (1: V-cycle, 2: W-cycle, the
-    default), ``mg_omega`` (smoother relaxation, 1) and ``coarse_sweeps`` (40).
+    default; coarse levels under ``mg_w_min_cells`` = 1024 cells are visited once), ``mg_omega``
+    (smoother relaxation, 1) and ``coarse_sweeps`` (40).
     """
 
     def __init__(self, grid: Grid) -> None:
@@ -346,13 +347,14 @@ class PoissonSolver:
         self.jacobi_omega = 1.0
         self.sor_omega = None
         self.mg_nu, self.mg_gamma, self.mg_omega, self.coarse_sweeps = 2, 2, 1.0, 40
+        self.mg_w_min_cells = 1024
 
     def solve(self, kappa: np.ndarray, dirichlet: np.ndarray, method: str = "mgpcg", tol: float = 1e-6,
               max_iter: int | None = None, x0: np.ndarray | None = None) -> SolveResult:
         """kappa: float (nx, ny, nz) > 0 cell permeability; dirichlet: int8 (nx, ny, nz), 0 unknown,
         1 u = 1 (start ball), 2 u = 0 (goal ball); x0: optional float (nx, ny, nz) initial guess
         (its Dirichlet cells are ignored). max_iter: default 100 for mg and mgpcg, 100 n_max + 1000
-        for sor, 20 n_max^2 + 2000 for jacobi."""
+        for sor, 20 n_max^2 + 2000 for jacobi (which runs in batches of JACOBI_BATCH)."""
         d = np.asarray(dirichlet)
         if d.shape != self.grid.shape or d.dtype.kind not in "iu":
             raise ValueError(f"dirichlet: expected an integer array of shape {self.grid.shape}, "
@@ -392,8 +394,9 @@ class PoissonSolver:
         ws = _workspace(self.grid.ndim, self.cells)
         ws.bind(self.levels)
         mg = ws.mg
-        mg.nu, mg.gamma, mg.omega, mg.coarse_sweeps = self.mg_nu, self.mg_gamma, self.mg_omega, self.coarse_sweeps
-        bnorm = math.sqrt(ws._load(kappa64, fixed.astype(np.int8), start, self._weights))
+        mg.nu, mg.gamma, mg.omega = self.mg_nu, self.mg_gamma, self.mg_omega
+        mg.coarse_sweeps, mg.w_min_cells = self.coarse_sweeps, self.mg_w_min_cells
+        bnorm = math.sqrt(ws.load(kappa64, fixed.astype(np.int8), start, self._weights))
         if bnorm == 0.0:  # every Dirichlet neighbour is 0: so is every free cell
             u = np.where(fixed, start, 0.0)
             return SolveResult(u, method, 0, 0.0, (0.0,), time.perf_counter() - t0)
@@ -413,7 +416,7 @@ class PoissonSolver:
                 ws.run_jacobi(bnorm, tol, int(max_iter), history, self.jacobi_omega)
             relres = history[-1]  # these histories hold true residuals of the iterates
         u = np.empty(shape, np.float64)
-        ws._extract(u)
+        ws.extract(u)
         return SolveResult(u, method, len(history) - 1, relres, tuple(history), time.perf_counter() - t0)
 
     # -- for benchmarks -----------------------------------------------------------------------
