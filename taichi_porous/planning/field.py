@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import SolverError
 from ..grid import Grid
 from ..kernels import permeability as perm
 from ..kernels import poisson, streamlines
@@ -76,7 +77,15 @@ def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float
     kappa = perm.permeability(risk, solid, kappa_solid=options.kappa_solid, kappa_min=options.kappa_min,
                               power=options.risk_power)
     dirichlet = dirichlet_mask(grid, start, goal, r)
-    result = poisson.solver_for(grid).solve(kappa, dirichlet, method=options.solver, tol=options.tol)
+    solver = poisson.solver_for(grid)
+    try:
+        result = solver.solve(kappa, dirichlet, method=options.solver, tol=options.tol)
+    except SolverError:
+        if options.solver != "mgpcg":
+            raise
+        # a float32 preconditioner can lose definiteness on extreme contrasts: plain multigrid
+        # (the same hierarchy, no CG recurrence) is the robust fallback
+        result = solver.solve(kappa, dirichlet, method="mg", tol=options.tol)
     velocity = streamlines.darcy_velocity(grid, kappa, result.u)
     step = 0.5 * min(grid.spacing[: grid.ndim])
     max_points = int(np.ceil(max_length / step)) + 8
