@@ -186,13 +186,18 @@ def _summary(plan, report) -> str:
 @click.option("--png", "png_path", type=click.Path(dir_okay=False), default=None, help="Write a PNG summary.")
 @click.option("--data-dir", type=click.Path(file_okay=False, exists=True), default=None,
               help="Folder that mesh and map paths resolve in (default: the scenario's).")
+@click.option("--max-memory", default=None, help="Memory budget, e.g. 8G (default: half of physical memory).")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
 def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, rrd_path,
-         png_path, data_dir, quiet, arch, precision):
+         png_path, data_dir, max_memory, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
+    from . import resources
+
     s = _load(scenario_path, data_dir)
+    budget = resources.parse_size(max_memory) if max_memory else None
+    resources.check(s, _planner_options(seeds, update_interval, family_slack), budget, method=method)
     _init(arch, precision)
     from .io import export
     from .io import plan as plan_io
@@ -351,6 +356,25 @@ def bench_plan(agents, seed, update_interval, as_json, arch):
                    f"{row['peak_rss_mb']:>8.0f}  {ph}")
     if "growth_exponent" in r:
         click.echo(f"growth exponent of wall time in N: {r['growth_exponent']:.2f}")
+
+
+@main.command(name="profile")
+@click.argument("scenario_path", metavar="SCENARIO")
+@click.option("--method", default="decentralized", show_default=True,
+              type=click.Choice(["decentralized", "centralized", "sequential"]))
+@click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=None)
+@click.option("--onboard", "onboard_agent", default=None, help="Replan this agent alone on one thread.")
+@click.option("--json", "as_json", is_flag=True)
+@ARCH
+def profile_cmd(scenario_path, method, update_interval, onboard_agent, as_json, arch):
+    """A plan run with Taichi's kernel profiler and phase timers (compile time apart)."""
+    from . import profiling
+
+    s = _load(scenario_path)
+    if onboard_agent:
+        _agent_or_fail(s, onboard_agent, scenario_path)
+    r = profiling.profile(s, method, _planner_options(64, update_interval, 0.1), onboard_agent, arch=arch)
+    click.echo(json.dumps(r, default=str) if as_json else profiling.format_profile(r))
 
 
 @main.group()
