@@ -143,8 +143,12 @@ def run_plan(s, method, options, progress=None, priority_order=None):
         metrics["min_separation"] = sep.worst
     failures = list(plan.failures)
     status = plan.status
-    if status == "solved" and not report.ok:
-        bad = [c for c in report.checks if not c.ok]
+    # the MILP baseline has no turn-rate or v_min model: those checks are reported, not enforced
+    unmodelled = set(metrics.get("milp", {}).get("unmodelled_checks", ())) if method == "milp" else set()
+    bad = [c for c in report.checks if not c.ok and c.name not in unmodelled]
+    if unmodelled:
+        metrics["unmodelled_failed_checks"] = [c.name for c in report.checks if not c.ok and c.name in unmodelled]
+    if status == "solved" and bad:
         status = "infeasible"
         failures.append({"agent": "*", "reason": "plan failed independent verification: " +
                          "; ".join(f"{c.name} worst {c.worst:.4g} vs {c.limit:.4g} ({c.detail})" for c in bad)})
@@ -167,7 +171,11 @@ def _summary(plan, report) -> str:
         lines.append("  phases: " + ", ".join(f"{k} {v:.2f}s" for k, v in phases.items()))
     for f in plan.failures:
         lines.append(f"  failure: {f.get('agent')}: {f.get('reason')}")
-    lines.append(f"  verify: {'ok' if report.ok else 'FAILED'}")
+    skipped = m.get("unmodelled_failed_checks")
+    if skipped and not any(not c.ok and c.name not in skipped for c in report.checks):
+        lines.append(f"  verify: ok except what this model does not have: {', '.join(skipped)}")
+    else:
+        lines.append(f"  verify: {'ok' if report.ok else 'FAILED'}")
     return "\n".join(lines)
 
 

@@ -20,11 +20,12 @@ PAPER_TABLE3 = {1: {"mission_time": 20, "compute_seconds": 70.2, "normalized_cos
                 4: {"mission_time": 29, "compute_seconds": 45.0, "normalized_cost": 1.33}}
 
 
-def _plan(s, method, update_interval=None, **kw):
+def _plan(s, method, update_interval=None, milp_time_limit: float = 60.0):
     from .cli import _planner_options, run_plan
 
+    options = {"time_limit": milp_time_limit} if method == "milp" else _planner_options(64, update_interval, 0.1)
     t0 = time.perf_counter()
-    p, report, _ = run_plan(s, method, _planner_options(64, update_interval, 0.1), None)
+    p, report, _ = run_plan(s, method, options, None)
     return p, report, time.perf_counter() - t0
 
 
@@ -42,7 +43,7 @@ def table1(agents=(3, 5, 10), trials: int = 25, seed: int = 0, milp_time_limit: 
             if progress:
                 progress(f"table1 N={n} trial {k + 1}/{trials}")
             pde, rep_pde, tp = _plan(s, "centralized")
-            milp, rep_milp, tm = _plan(s, "milp")
+            milp, rep_milp, tm = _plan(s, "milp", milp_time_limit=milp_time_limit)
             t_pde.append(tp)
             t_milp.append(tm)
             if pde.status == "solved" and milp.status == "solved":

@@ -9,9 +9,11 @@ at its start up to its start step and at its goal from its deadline step on (hel
 with ``after_arrival = "remove"``); d_i(k) = p_i(k+1) - p_i(k).
 
 * Norm: |d|_M of the regular M-gon (M a power of two) in the lifted form of Ben-Tal and Nemirovski
-  (O(log M) rows and columns): cos(pi/M) |d| <= |d|_M <= |d|; 3D nests it on (|d_xy|_M, d_z).
-* Speed: |d|_M <= v_max dt c, c chosen so that the true speed stays <= v_max (below, ``cap``);
-  climb_max bounds |d_z| exactly. v_min and the turn rate are not modelled (non-convex).
+  (O(log M) rows and columns): cos(pi/M) |d| <= |d|_M <= |d|; 3D nests it on (|d_xy|_M, d_z). Each
+  agent's polygon is turned to have a face normal on its start-goal line: straight flight is exact.
+* Speed: |d|_M <= v_max dt c with c such that the true speed stays <= v_max; climb_max bounds
+  |d_z| exactly. v_min and the turn rate are not modelled (non-convex); speeds below v_min before
+  arrival are reported in metrics["milp"]["v_min_violations"].
 * Objective: sum of l_i(k) >= |d_i(k)|_M (a lower bound of the true length).
 * Disjunctions: every pair's separation and every agent's obstacle avoidance is "some face f holds
   at both ends of the interval": n_f . r(tau_k) >= b_f and n_f . r(tau_k+1) >= b_f, r = p_i - p_j
@@ -20,14 +22,17 @@ with ``after_arrival = "remove"``); d_i(k) = p_i(k+1) - p_i(k).
   distance holds too. One binary per face and interval, big-M from reachable sets: no margin
   argument about what happens between decision times is needed.
 
-Solution. Lazy constraint generation: solve without disjunctions, add those the solution violates
-(with their neighbouring intervals), repeat. Every round is a relaxation of the full model, so its
-dual bound is a valid lower bound and a conflict-free solution is the model's optimum within the
-gap; scouting rounds use a loose gap, the complete set is then solved at ``mip_rel_gap``. The MILP
-uses a coarse norm (``polygon_sides``); the incumbent's faces are then fixed and the LP re-solved
-with a 1024-gon (``_POLISH_SIDES``), which leaves no big-M slack and a length within 5e-6 of
-Euclidean for that homotopy class. ``lower_bound`` is valid for the model whose speed limit is
-v_max cos(pi/M) cos(pi/1024) (per nesting level in 3D) and whose separation is polygonal.
+Solution. (1) A priority plan of the same model (each agent's MILP against the trajectories of
+those before it) gives an upper bound. (2) Lazy constraint generation on the full model: solve
+without disjunctions, add those the solution violates (with their neighbouring intervals), repeat;
+every round is a relaxation, so its dual bound is a lower bound of the model, and a conflict-free
+solution is optimal within the gap. Scouting rounds use a loose gap, the complete set is then solved
+at ``mip_rel_gap``; the rounds stop once the bound is within the gap of a known plan or at the time
+limit. (3) The better plan's faces are fixed and the LP re-solved with a 1024-gon norm
+(``_POLISH_SIDES``): no big-M slack, and a length within 5e-6 of Euclidean-optimal for that
+homotopy class and timing pattern. ``lower_bound`` (and ``gap``, ``certified_gap`` = total length /
+lower_bound - 1) hold for the model with speed limit v_max cos(pi/M) cos(pi/1024) (squared in 3D),
+polygonal separation and these decision steps.
 
 Obstacles: boxes exactly (dilated by the clearance), cylinders and spheres through circumscribing
 polytopes (conservative); mesh and grid-map obstacles and events are reported as failures.
@@ -48,24 +53,27 @@ from ..scenario import Box, Cylinder, Scenario, Sphere
 from .result import PlanResult, time_base
 
 NOTE = "point-mass model: no turn-rate or v_min constraint"
+UNMODELLED = ("turn_rate", "speed_min")  # the verifier's checks this model does not try to meet
 _KEYS = ("time_limit", "steps", "polygon_sides", "separation_sides", "obstacle_sides", "mip_rel_gap", "lazy")
 _POLISH_SIDES = 1024
 _WINDOW = 1  # a violated disjunction enters the model with this many neighbouring intervals each side
 _SCOUT_GAP = 1e-2  # relative MIP gap of the scouting rounds
+_SEQUENTIAL_GAP = 1e-3  # relative MIP gap of the priority plan's single-agent problems
+_DESCENT_SWEEPS = 3  # at most, over all agents, after the priority plan
 
 
 def plan(scenario: Scenario, options=None, progress=None, *, time_limit: float = 60.0, steps: int | None = None,
-         polygon_sides: int = 32, separation_sides: int = 4, obstacle_sides: int = 8, mip_rel_gap: float = 1e-4,
+         polygon_sides: int = 256, separation_sides: int = 4, obstacle_sides: int = 8, mip_rel_gap: float = 1e-4,
          lazy: bool = True) -> PlanResult:
     """Minimum total path length plan of all agents; ``metrics["milp"]`` reports the solve.
 
     ``options``: the planners' common argument; a mapping may override any keyword below; anything
-    else (e.g. the PDE planners' PlannerOptions) is ignored. ``time_limit`` (s) bounds the MILP
-    rounds; ``steps``: regular decision intervals over the horizon (default 12); ``polygon_sides``:
-    the MILP's norm polygon (power of two >= 8); ``separation_sides`` (even, planar; 3D uses the 6
-    axis faces) and ``obstacle_sides`` (cylinders, sphere slices): circumscribing polygons;
-    ``mip_rel_gap``: the final rounds' relative gap; ``lazy``: constraint generation (else all
-    disjunctions at once).
+    else (e.g. the PDE planners' PlannerOptions) is ignored. ``time_limit`` (s) bounds the priority
+    plan and the MILP rounds (the polish LP comes after); ``steps``: regular decision intervals over
+    the horizon (default 12); ``polygon_sides``: the MILP's norm polygon (power of two >= 8);
+    ``separation_sides`` (even, planar; 3D uses the 6 axis faces) and ``obstacle_sides`` (cylinders,
+    sphere slices): circumscribing polygons; ``mip_rel_gap``: the final rounds' relative gap;
+    ``lazy``: constraint generation (else all disjunctions at once).
     """
     kw = dict(time_limit=time_limit, steps=steps, polygon_sides=polygon_sides, separation_sides=separation_sides,
               obstacle_sides=obstacle_sides, mip_rel_gap=mip_rel_gap, lazy=lazy)
@@ -84,7 +92,7 @@ def plan(scenario: Scenario, options=None, progress=None, *, time_limit: float =
     phases: dict[str, float] = {}
     fine = time_base(scenario.horizon, scenario.time_step)
     info = {"status": "infeasible", "gap": None, "objective": None, "lower_bound": None, "seconds": 0.0,
-            "binaries": 0, "decision_steps": 0, "rounds": 0, "note": NOTE,
+            "binaries": 0, "decision_steps": 0, "rounds": 0, "note": NOTE, "unmodelled_checks": UNMODELLED,
             "separation_model": (f"{kw['separation_sides']}-gon" if scenario.planar else "cube") +
             f" circumscribing the {scenario.separation:g} m disc, face held over each decision interval"}
     P = tl = None
@@ -110,18 +118,20 @@ class _Timeline:
     tau: np.ndarray  # (K+1,) decision times (s)
     first: np.ndarray  # (N,) decision step of each agent's start: at its start up to it
     last: np.ndarray  # (N,) decision step of its deadline: at its goal from it
-    end: np.ndarray  # (N,) it is in the airspace on intervals first <= k < end
+    begin: np.ndarray  # (N,) first, or the step before if start_time is off the time base (rows begin there)
+    end: np.ndarray  # (N,) it is in the airspace on intervals begin <= k < end
 
     @staticmethod
     def build(scn: Scenario, fine: np.ndarray, steps: int) -> "_Timeline":
         h, n = scn.time_step, len(fine) - 1
+        appear = np.array([math.floor(a.start_time / h + 1e-9) for a in scn.agents])
         s_idx = np.array([math.ceil(a.start_time / h - 1e-9) for a in scn.agents])
         t_idx = np.minimum([math.floor(a.arrival_time / h + 1e-9) for a in scn.agents], n)
         stride = max(1, round(n / steps))
-        idx = np.unique(np.concatenate([np.arange(0, n + 1, stride), [n], s_idx, t_idx]))
+        idx = np.unique(np.concatenate([np.arange(0, n + 1, stride), [n], appear, s_idx, t_idx]))
         first, last = np.searchsorted(idx, s_idx), np.searchsorted(idx, t_idx)
         end = last if scn.after_arrival == "remove" else np.full_like(last, len(idx) - 1)
-        return _Timeline(idx, fine[idx], first, last, end)
+        return _Timeline(idx, fine[idx], first, last, np.searchsorted(idx, appear), end)
 
 
 FREE, FROZEN, IGNORED = 0, 1, 2  # an agent's role in a model: planned, a fixed trajectory, absent
@@ -194,6 +204,16 @@ class _Rows:
         r, c, v = (np.concatenate([p[k] for p in self.parts]) for k in range(3))
         a = sp.csr_array((v, (r, c)), shape=(self.count, n_cols))
         return LinearConstraint(a, np.concatenate(self.lo), np.concatenate(self.hi))
+
+
+def _scale(term, w):
+    """A term (cols, coefs, const) times per-row weights w (R,)."""
+    return term[0], term[1] * np.asarray(w)[:, None], term[2] * w
+
+
+def _sum(*terms):
+    """One term (cols, coefs, const) of the sum of terms."""
+    return (np.hstack([t[0] for t in terms]), np.hstack([t[1] for t in terms]), sum(t[2] for t in terms))
 
 
 def _directions(m: int, offset: float = 0.0) -> np.ndarray:
@@ -307,6 +327,11 @@ def _obstacle_faces(scn: Scenario, dim: int, sides: int):
     return out
 
 
+def _margin(scn: Scenario) -> float:
+    """Distances the model keeps above separation and clearance (m): absorbs LP tolerances."""
+    return 1e-6 * max(h - l for h, l in zip(scn.domain.max, scn.domain.min))
+
+
 def _unsupported(scn: Scenario) -> list[dict]:
     out = [{"agent": "*", "reason": f"milp: obstacles[{n}] of kind {o.kind!r} is not modelled "
             "(box, cylinder and sphere only)"} for n, o in enumerate(scn.obstacles)
@@ -329,7 +354,7 @@ class _Model:
         self.role = np.full(n, FREE) if role is None else np.asarray(role)
         self.dim = dim = 2 if scn.planar else 3
         self.box = np.array(scn.domain.min[:dim]), np.array(scn.domain.max[:dim])
-        self.margin = 1e-6 * float(np.max(self.box[1] - self.box[0]))  # absorbs LP tolerances
+        self.margin = _margin(scn)
         self.starts = np.array([a.start[:dim] for a in scn.agents])
         self.goals = np.array([a.goal[:dim] for a in scn.agents])
         self.vmax = np.array([a.v_max for a in scn.agents])
@@ -338,7 +363,7 @@ class _Model:
         # true speed <= v_max: the polish's cap covers its own polygon, the MILP's cap both, so
         # every MILP incumbent is feasible for the polish
         self.sides = kw["polygon_sides"]
-        fine_c = math.cos(math.pi / _POLISH_SIDES) ** (dim - 1) * (1.0 - 1e-7)
+        fine_c = math.cos(math.pi / _POLISH_SIDES) ** (dim - 1) * (1.0 - 1e-6)  # 1e-6: LP tolerance
         coarse_c = math.cos(math.pi / self.sides) ** (dim - 1)
         self.milp_core = self._core(self.sides, fine_c * coarse_c)
         self.polish_core = self._core(_POLISH_SIDES, fine_c)
@@ -367,8 +392,9 @@ class _Model:
             need = float(np.linalg.norm(self.goals[n] - self.starts[n]))
             rise = abs(self.goals[n, -1] - self.starts[n, -1]) if self.dim == 3 else 0.0
             if need > a.v_max * span:
-                out.append({"agent": a.id, "reason": f"milp: goal out of reach: {need:.4g} m in {span:g} s (start and "
-                            f"deadline on the time base) needs {need / max(span, 1e-12):.4g} m/s > v_max {a.v_max:g} m/s"})
+                out.append({"agent": a.id, "reason": f"milp: goal out of reach: {need:.4g} m in {span:g} s (start "
+                            f"and deadline on the time base) needs {need / max(span, 1e-12):.4g} m/s > v_max "
+                            f"{a.v_max:g} m/s"})
             elif a.climb_max is not None and rise > a.climb_max * span:
                 out.append({"agent": a.id, "reason": f"milp: climb of {rise:.4g} m in {span:g} s exceeds "
                             f"climb_max {a.climb_max:g} m/s"})
@@ -391,18 +417,30 @@ class _Model:
         def disp(axis):  # d_i(k)[axis] as one term
             e = np.zeros((len(i), dim))
             e[:, axis] = 1.0
-            (c1, v1, k1), (c2, v2, k2) = lay.terms(i, k + 1, e), lay.terms(i, k, e, -1.0)
-            return np.hstack([c1, c2]), np.hstack([v1, v2]), k1 + k2
+            return _sum(lay.terms(i, k + 1, e), lay.terms(i, k, e, -1.0))
 
-        norm = _cone(rows, alloc, disp(0), disp(1), sides)
+        def rotated(x1, x2, angle):  # R(-angle) (x1, x2), per row
+            c, s = np.cos(angle), np.sin(angle)
+            return _sum(_scale(x1, c), _scale(x2, s)), _sum(_scale(x1, -s), _scale(x2, c))
+
+        turn, tilt = self._turns(sides)
+        norm = _cone(rows, alloc, *rotated(disp(0), disp(1), turn[i]), sides)
         if dim == 3:
-            norm = _cone(rows, alloc, _var(norm, 1.0), disp(2), sides)
+            norm = _cone(rows, alloc, *rotated(_var(norm, 1.0), disp(2), tilt[i]), sides)
             climb = np.array([np.inf if a.climb_max is None else a.climb_max for a in self.scn.agents])[i] * dt
             ok = np.isfinite(climb)
             rows.add([tuple(t[ok] for t in disp(2))], lo=-climb[ok], hi=climb[ok])
         rows.add([_var(norm, 1.0)], hi=self.vmax[i] * dt * factor)
         rows.add([_var(norm, 1.0), _var(lay.lcol[i, k], -1.0)], hi=0.0)
         return _Core(rows, n[0])
+
+    def _turns(self, sides: int):
+        """(N,) rotations of each agent's norm polygon (inner, and outer in 3D) that put a face normal
+        on its straight start-goal direction: straight flight is then measured exactly."""
+        d = self.goals - self.starts
+        turn = np.arctan2(d[:, 1], d[:, 0]) - np.pi / sides
+        tilt = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])) - np.pi / sides if self.dim == 3 else None
+        return turn, tilt
 
     def _support(self, normals):
         """(N, K+1, F) lower and upper bounds of n_f . p_i(k) over each agent's reachable set."""
@@ -423,13 +461,13 @@ class _Model:
         role = self.role
         if pair:
             pi, pj = np.triu_indices(n, 1)
-            flown = (k_all >= np.maximum(tl.first[pi], tl.first[pj])[:, None]) & \
+            flown = (k_all >= np.maximum(tl.begin[pi], tl.begin[pj])[:, None]) & \
                     (k_all < np.minimum(tl.end[pi], tl.end[pj])[:, None]) & \
                     (((role[pi] == FREE) | (role[pj] == FREE)) & (role[pi] != IGNORED) & (role[pj] != IGNORED))[:, None]
             g, k = np.nonzero(flown)
             i, j = pi[g], pj[g]
         else:
-            g, k = np.nonzero((k_all >= tl.first[:, None]) & (k_all < tl.end[:, None]) & (role == FREE)[:, None])
+            g, k = np.nonzero((k_all >= tl.begin[:, None]) & (k_all < tl.end[:, None]) & (role == FREE)[:, None])
             i, j = g, None
         lo_p, hi_p = self._support(normals)
         lo = hi = None
@@ -462,12 +500,19 @@ class _Model:
 
     def objective_value(self, P: np.ndarray) -> float:
         """The MILP's objective at positions P (N, K+1, dim): sum of the polygon norms |d|_M."""
-        d = np.diff(P, axis=1)[self.lay.moving]
+        i, k = np.nonzero(self.lay.moving)
+        d = P[i, k + 1] - P[i, k]
         u = _directions(self.sides, np.pi)  # the lifted polygon's face normals (vertices on the axes)
-        norm = (d[:, :2] @ u.T).max(axis=1)
+        turn, tilt = self._turns(self.sides)
+
+        def norm(x1, x2, angle):
+            c, s = np.cos(angle), np.sin(angle)
+            return (np.stack([c * x1 + s * x2, -s * x1 + c * x2], axis=1) @ u.T).max(axis=1)
+
+        out = norm(d[:, 0], d[:, 1], turn[i])
         if self.dim == 3:
-            norm = (np.stack([norm, d[:, 2]], axis=1) @ u.T).max(axis=1)
-        return float(norm.sum())
+            out = norm(out, d[:, 2], tilt[i])
+        return float(out.sum())
 
     def objective(self, n: int) -> np.ndarray:
         c = np.zeros(n)
@@ -522,22 +567,26 @@ def _lazy(model: _Model, kw: dict, deadline: float, say, upper: float = np.inf) 
                    bounds=model.bounds(core.n_cols, z_ub), constraints=(core.rows + rows).constraint(n),
                    options={"time_limit": left, "mip_rel_gap": gap, "disp": False})
         run.binaries = len(z_ub)
+        dual = getattr(res, "mip_dual_bound", None)  # absent without binaries (an LP)
+        if dual is None and res.status == 0:
+            dual = res.fun
+        if dual is not None and np.isfinite(dual):
+            run.bound = max(run.bound, dual)
         if res.x is None:
             run.infeasible = res.status == 2
             break
-        dual = getattr(res, "mip_dual_bound", None)  # absent without binaries (an LP)
-        run.bound = max(run.bound, res.fun if dual is None else dual)
         P = model.lay.positions(res.x)
         bad = [(f.slack(P).max(axis=1) < -tol) & ~a for f, a in zip(fams, active)]
-        if not any(b.any() for b in bad):
-            if run.best is None or res.fun < run.best[0]:
-                run.best = (res.fun, P)
+        clean = not any(b.any() for b in bad)
+        if clean and (run.best is None or res.fun < run.best[0]):
+            run.best = (res.fun, P)
+        if run.bound >= min(upper, run.best[0] if run.best else np.inf) * (1.0 - kw["mip_rel_gap"]):
+            break  # a known plan is proven within the gap
+        if clean:
             if gap <= kw["mip_rel_gap"] or res.status != 0:
                 break
             gap = kw["mip_rel_gap"]  # the scouting set is complete: solve it tightly
             continue
-        if run.bound >= upper * (1.0 - kw["mip_rel_gap"]):
-            break
         for f, a, b in zip(fams, active, bad):  # add the violated members and their neighbours in time
             grid = np.zeros((f.group.max() + 1 if len(f.group) else 0, len(model.tl.tau) + _WINDOW), bool)
             for dk in range(-_WINDOW, _WINDOW + 1):
@@ -547,24 +596,45 @@ def _lazy(model: _Model, kw: dict, deadline: float, say, upper: float = np.inf) 
 
 
 def _sequential(model: _Model, kw: dict, deadline: float, say):
-    """A conflict-free plan of the same model by priority planning: each agent in turn (priority,
-    else the longest first) against the trajectories of those before it. (N, K+1, dim) or None."""
+    """A conflict-free plan of the same model, or None: priority planning (each agent, by priority
+    or else the longest first, against the trajectories of those before it), then block descent
+    (each agent re-planned against all the others, the joint polish after each sweep; the total
+    never increases). Single-agent problems at a looser gap, within half the time limit."""
     scn, n = model.scn, len(model.scn.agents)
+    kw = dict(kw, mip_rel_gap=max(kw["mip_rel_gap"], _SEQUENTIAL_GAP))
+    deadline = min(deadline, time.perf_counter() + 0.5 * kw["time_limit"])
     straight = np.linalg.norm(model.goals - model.starts, axis=1)
     order = sorted(range(n), key=lambda i: (scn.agents[i].priority or math.inf, -straight[i]))
-    role, frozen = np.full(n, IGNORED), model.lay.const.copy()
-    for i in order:
+    role, P = np.full(n, IGNORED), model.lay.const.copy()
+
+    def replan(i, upper=np.inf):
         r = role.copy()
         r[i] = FREE
-        sub = _Model(scn, model.tl, kw, r, frozen)
+        sub = _Model(scn, model.tl, kw, r, P)
         if sub.failures:
             return None
-        run = _lazy(sub, kw, deadline, lambda m: say(f"milp sequential {scn.agents[i].id} {m}"))
-        if run.best is None:
+        run = _lazy(sub, kw, deadline, lambda m: say(f"milp sequential {scn.agents[i].id} {m}"), upper)
+        return None if run.best is None else _polish(sub, run.best[1])[i]
+
+    for i in order:
+        path = replan(i)
+        if path is None:
             return None
-        frozen[i] = _polish(sub, run.best[1])[i]
-        role[i] = FROZEN
-    return frozen
+        P[i], role[i] = path, FROZEN
+    P = _polish(model, P)
+    for _ in range(_DESCENT_SWEEPS):
+        before = _lengths(P).sum()
+        for i in np.argsort(straight - _lengths(P)):  # the longest detours first
+            mine = _lengths(P[i:i + 1])[0]
+            if mine <= straight[i] * (1 + kw["mip_rel_gap"]) or time.perf_counter() >= deadline:
+                continue  # straight already (or no time left)
+            path = replan(i, upper=mine)
+            if path is not None and _lengths(path[None])[0] < mine:
+                P[i] = path
+        P = _polish(model, P)
+        if _lengths(P).sum() > before * (1 - kw["mip_rel_gap"]):
+            break
+    return P
 
 
 def _solve(model: _Model, kw: dict, info: dict, phases: dict, say):
@@ -572,7 +642,7 @@ def _solve(model: _Model, kw: dict, info: dict, phases: dict, say):
     plan; returns (positions (N, K+1, dim) or None, failures)."""
     t0 = time.perf_counter()
     deadline = t0 + kw["time_limit"]
-    seq = _sequential(model, kw, deadline, say)
+    seq = _sequential(model, kw, deadline, say) if len(model.scn.agents) > 1 else None
     t1 = time.perf_counter()
     phases["sequential"] = t1 - t0
     upper = np.inf if seq is None else model.objective_value(seq)
@@ -580,21 +650,20 @@ def _solve(model: _Model, kw: dict, info: dict, phases: dict, say):
     phases["milp"] = time.perf_counter() - t1
     info.update(seconds=time.perf_counter() - t0, rounds=run.rounds, binaries=run.binaries,
                 sequential_length=None if seq is None else float(_lengths(seq).sum()))
-    plans = [p for p in (seq, None if run.best is None else run.best[1]) if p is not None]
+    plans = [(name, p) for name, p in (("sequential", seq), ("milp", run.best and run.best[1])) if p is not None]
     if not plans:
         reason = ("the MILP is infeasible (in its conservative model: polygonal separation and speed, "
                   f"{len(model.tl.tau) - 1} decision steps)") if run.infeasible else \
             f"no conflict-free solution within the time limit of {kw['time_limit']:g} s ({run.rounds} rounds)"
         return None, [{"agent": "*", "reason": "milp: " + reason}]
     t2 = time.perf_counter()
-    P = min((_polish(model, p) for p in plans), key=lambda p: _lengths(p).sum())
+    source, P = min(((name, _polish(model, p)) for name, p in plans), key=lambda c: _lengths(c[1]).sum())
     phases["polish"] = time.perf_counter() - t2
     objective = model.objective_value(P)
     bound = run.bound if np.isfinite(run.bound) else None
     gap = None if bound is None else max(objective - bound, 0.0) / max(objective, 1e-12)
     info.update(status="solved", optimal=gap is not None and gap <= kw["mip_rel_gap"] * (1 + 1e-9),
-                objective=objective, lower_bound=bound, gap=gap,
-                source="milp" if run.best is not None and P is not plans[0] or seq is None else "sequential")
+                objective=objective, lower_bound=bound, gap=gap, source=source)
     return P, []
 
 
@@ -623,7 +692,7 @@ def _lengths(P: np.ndarray) -> np.ndarray:
 def _result(scn, fine, tl, P, failures, info, phases, t_start) -> PlanResult:
     """Sample the decision polyline on the time base (exact: decision times are samples)."""
     t1 = time.perf_counter()
-    n_t, tolerance = len(fine), scn.resolved_goal_tolerance()
+    n_t = len(fine)
     agents, slow = [], []
     for n, a in enumerate(scn.agents):
         pos = np.full((n_t, 3), np.nan)
@@ -633,17 +702,20 @@ def _result(scn, fine, tl, P, failures, info, phases, t_start) -> PlanResult:
                 pos[:, ax] = np.interp(np.arange(n_t), tl.index, P[n, :, ax])
             if P.shape[2] == 2:
                 pos[:, 2] = scn.domain.min[2]
-            pos[fine < a.start_time - 1e-9] = np.nan
-            # arrival: from this sample on it stays within the goal tolerance
-            away = np.flatnonzero(np.linalg.norm(pos - np.asarray(a.goal), axis=1) > tolerance)
+            pos[: math.floor(a.start_time / scn.time_step + 1e-9)] = np.nan  # rows from the sample at or before it
+            # arrival: from this sample on it is at its goal (to LP precision: snapped to it exactly,
+            # a shift well inside the model's margin); it is there from its deadline step at the latest
+            away = np.flatnonzero(np.linalg.norm(pos - np.asarray(a.goal), axis=1) > 0.1 * _margin(scn))
             k_arr = away[-1] + 1 if len(away) else 0
             if k_arr < n_t:
                 arrived = float(fine[k_arr])
-                if scn.after_arrival == "remove":
-                    pos[k_arr + 1:] = np.nan
-            speed = np.linalg.norm(np.diff(pos[: k_arr + 1], axis=0), axis=1) / np.diff(fine[: k_arr + 1])
-            speed = speed[np.isfinite(speed)]
-            if a.v_min > 0 and len(speed) and speed.min() < a.v_min - 1e-9:
+                pos[k_arr:] = np.nan if scn.after_arrival == "remove" else a.goal
+                pos[k_arr] = a.goal
+            # v_min is not modelled: report the segments the verifier holds to it (from the start
+            # time to the one that reaches the goal, exclusive)
+            cruise = (fine[:-1] >= a.start_time - 1e-9) & (fine[1:] < (arrived or np.inf) - 1e-9)
+            speed = (np.linalg.norm(np.diff(pos, axis=0), axis=1) / np.diff(fine))[cruise]
+            if a.v_min > 0 and len(speed) and speed.min() < a.v_min * (1 - 1e-6):
                 slow.append({"agent": a.id, "min_speed": float(speed.min()), "v_min": a.v_min})
         seg = np.linalg.norm(np.diff(pos, axis=0), axis=1)
         agents.append(AgentPlan(a.id, pos, arrived, float(np.nansum(seg))))
@@ -652,7 +724,7 @@ def _result(scn, fine, tl, P, failures, info, phases, t_start) -> PlanResult:
     if P is not None:
         lb = info["lower_bound"]
         info["certified_gap"] = total / lb - 1.0 if lb else None
-        info["v_min_violations"] = slow  # v_min is not modelled: agents below it before arrival
+        info["v_min_violations"] = slow
     metrics = {"total_length": total, "compute_seconds": time.perf_counter() - t_start,
                "phases": {k: round(v, 4) for k, v in phases.items()}, "milp": info}
     status = "infeasible" if failures else "solved"
