@@ -10,11 +10,13 @@ turns a failed verification into "infeasible"): the verifier (``taichi_porous.ve
 plan as JSON, as a user's tools would.
 
 Timing: each method plans one warm-up case per grid shape first (JIT compile or offline-cache
-load, reported as ``warmup_seconds``); ``median_seconds`` is over the timed cases, planner only.
+load, reported as ``warmup_seconds``); ``median_seconds`` (wall) and ``median_cpu_seconds``
+(process CPU, all threads: the figure that survives a shared machine) are over the timed cases,
+planner only. ``--verbose`` prints one line per case with the process's peak RSS.
 
     python benchmarks/safety.py --count 200 [--json] [--methods decentralized,sequential]
 
-Exit status 1 if any violation or error occurred.
+Exit status 1 if any violation, unexplained infeasibility or error occurred.
 """
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ import numpy as np
 SHAPES = (32, 48, 64)
 METHODS = ("decentralized", "sequential", "centralized")
 UPDATE_FRACTION = 0.1  # decentralized: information updates every tenth of the horizon
+KINDS = ("solved", "infeasible", "violation", "unexplained", "error")
 
 
 def case(seed: int) -> dict:
@@ -110,14 +113,21 @@ def warm_up(method: str) -> float:
 
 
 def summary(outcomes: list[Outcome]) -> dict:
-    n = len(outcomes)
-    count = {k: sum(o.kind == k for o in outcomes) for k in ("solved", "infeasible", "violation", "unexplained", "error")}
-    times = [o.seconds for o in outcomes if o.kind != "error"]
-    cpu = [o.cpu_seconds for o in outcomes if o.kind != "error"]
-    return {"cases": n, **{f"{k}_fraction": round(v / max(n, 1), 4) for k, v in count.items() if k in ("solved", "infeasible")},
+    n = max(len(outcomes), 1)
+    count = {k: sum(o.kind == k for o in outcomes) for k in KINDS}
+    timed = [o for o in outcomes if o.kind != "error"]
+    return {"cases": len(outcomes),
+            "solved_fraction": round(count["solved"] / n, 4),
+            "infeasible_fraction": round(count["infeasible"] / n, 4),
             "violations": count["violation"], "unexplained": count["unexplained"], "errors": count["error"],
-            "median_seconds": round(float(np.median(times)), 4) if times else None,
-            "median_cpu_seconds": round(float(np.median(cpu)), 4) if cpu else None}
+            "median_seconds": round(float(np.median([o.seconds for o in timed])), 4) if timed else None,
+            "median_cpu_seconds": round(float(np.median([o.cpu_seconds for o in timed])), 4) if timed else None}
+
+
+def _max_rss_mib() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
 def main(argv=None) -> int:
@@ -127,6 +137,7 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--arch", default="cpu", choices=["auto", "cpu", "cuda", "vulkan"])
     ap.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    ap.add_argument("--verbose", action="store_true", help="one line per case on stderr (seed, kind, seconds, RSS)")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     unknown = set(methods) - set(METHODS)
@@ -147,9 +158,12 @@ def main(argv=None) -> int:
             outcomes.append(o)
             if o.kind in ("violation", "unexplained", "error"):
                 bad.append(o)
-            if not args.json:
+            if args.verbose:
+                print(f"{method} seed {seed}: {o.kind} {o.seconds:.2f} s, max RSS {_max_rss_mib():.0f} MiB",
+                      file=sys.stderr, flush=True)
+            elif sys.stderr.isatty():
                 print(f"\r{method}: {len(outcomes)}/{len(seeds)}", end="", file=sys.stderr, flush=True)
-        if not args.json:
+        if sys.stderr.isatty() and not args.verbose:
             print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
         result["methods"][method] = {**summary(outcomes), "warmup_seconds": round(warm, 2)}
     result["problems"] = [asdict(o) for o in bad]
@@ -157,10 +171,13 @@ def main(argv=None) -> int:
         print(json.dumps(result, indent=1))
     else:
         print(f"{len(seeds)} random planar scenarios (seeds {seeds.start}..{seeds.stop - 1}), arch {info.arch}")
-        print(f"{'method':<14}{'solved':>8}{'infeas.':>9}{'violat.':>9}{'unexpl.':>9}{'errors':>8}{'median s':>10}{'warmup s':>10}")
+        print(f"{'method':<14}{'solved':>8}{'infeas.':>9}{'violat.':>9}{'unexpl.':>9}{'errors':>8}"
+              f"{'median s':>10}{'cpu s':>8}{'warmup s':>10}")
+        nan = float("nan")
         for m, r in result["methods"].items():
             print(f"{m:<14}{r['solved_fraction']:>8.1%}{r['infeasible_fraction']:>9.1%}{r['violations']:>9}"
-                  f"{r['unexplained']:>9}{r['errors']:>8}{r['median_seconds'] or float('nan'):>10.3f}{r['warmup_seconds']:>10.1f}")
+                  f"{r['unexplained']:>9}{r['errors']:>8}{r['median_seconds'] or nan:>10.3f}"
+                  f"{r['median_cpu_seconds'] or nan:>8.3f}{r['warmup_seconds']:>10.1f}")
         for o in bad:
             print(f"  {o.kind}: seed {o.seed} {o.method}: {o.detail}")
     return 1 if bad else 0

@@ -21,8 +21,12 @@ total          the sum
 
 Units: bytes; sizes of what a CPU run holds in host memory (on a GPU the fields live in device
 memory instead: the total is then an upper bound of either). The model follows the allocations of
-``planning.single.Context.build`` and the kernels; ``tests/test_safety.py``-style runs measure it
-within a factor of about 2 of the peak RSS growth (see ``tests/test_robustness.py``).
+``planning.single.Context.build`` and the kernels, at their largest (every tracer of the cache
+alive, streamline buffers of v_max x deadline); a 64 x 64 x 16 3D plan of 3 agents measures 1.2x
+its peak RSS growth in a fresh process (``tests/test_robustness.py``). ``kernels`` is the figure
+with a warm offline cache: the first run after an install compiles with LLVM and peaks ~150 MiB
+higher, once. The MILP baseline (``milp``) has no grid: only its verification part is estimated,
+not the HiGHS model (small teams only).
 """
 from __future__ import annotations
 
@@ -98,6 +102,13 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
 
     if method not in METHODS:
         raise ValueError(f"method {method!r}: expected one of {', '.join(METHODS)}")
+    samples = int(math.ceil(scenario.horizon / scenario.time_step - 1e-9)) + 1
+    verification = VERIFY_BYTES_PER_SAMPLE * len(scenario.agents) * samples
+    if method == "milp":
+        out = dict.fromkeys(("kernels", "grid_fields", "solver", "occupancy", "streamlines", "families"), 0)
+        out["verification"] = int(verification)
+        out["total"] = int(verification)
+        return out
     r = _real_bytes(precision)
     grid = scenario.grid
     nx, ny, nz = grid.shape
@@ -143,9 +154,9 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     max_points = np.unique(np.ceil(lengths[lengths > 0] / trace_step).astype(np.int64) + 8)
     tracers = max_points[::-1][:TRACER_CACHE]
     padded_cells = (nx + 2) * (ny + 2) * (1 if planar else nz + 2)
-    seeds = max(options.field.seeds, 64)
+    capacity = max(options.field.seeds, 64)  # StreamlineTracer._reserve: at least 64 seeds
     per_tracer = 4 * r * padded_cells + n
-    points = int(sum(seeds * int(p) * 3 * r for p in tracers))
+    points = int(sum(capacity * int(p) * 3 * r for p in tracers))
     widest = int(tracers[0]) if len(tracers) else 0
     streamlines = len(tracers) * per_tracer + points  # + the host copy of the traced points, below
 
@@ -166,9 +177,6 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     pmax = max(verts)
     search = c * k * pmax * 2 + c * (k + 2) * ((pmax + 31) // 32 * 4 + 8) + c * (pmax + 1) * 4
     families = kept + build + search
-
-    samples = int(math.ceil(scenario.horizon / scenario.time_step - 1e-9)) + 1
-    verification = VERIFY_BYTES_PER_SAMPLE * len(agents) * samples
 
     out = {"kernels": KERNEL_BYTES, "grid_fields": int(grid_fields), "solver": int(solver),
            "occupancy": int(occupancy), "streamlines": int(streamlines), "families": int(families),

@@ -1,0 +1,81 @@
+"""profiling.profile / onboard on a small scenario: each runs in its own spawned process (the kernel
+profiler is a ti.init option; onboard needs a one-thread runtime), so these tests also check that
+results and errors cross the process boundary."""
+import math
+
+import pytest
+
+from taichi_porous import profiling, scenario
+from taichi_porous.planning.field import FieldOptions
+from taichi_porous.planning.single import PlannerOptions
+
+
+def _small():
+    doc = {
+        "version": 1, "name": "profile-small", "separation": 0.3, "obstacle_clearance": 0.05, "time_step": 0.1,
+        "domain": {"min": [-2.0, -2.0, 0.0], "max": [2.0, 2.0, 0.0], "cells": [32, 32, 1]},
+        "agents": [  # three lanes west to east; the box sits in the middle one
+            {"id": "a", "start": [-1.6, -1.5, 0.0], "goal": [1.6, -1.5, 0.0], "arrival_time": 7.0,
+             "v_min": 0.5, "v_max": 1.0, "omega_max": 1.5},
+            {"id": "b", "start": [-1.6, 0.0, 0.0], "goal": [1.6, 0.1, 0.0], "arrival_time": 7.0,
+             "v_min": 0.5, "v_max": 1.0, "omega_max": 1.5},
+            {"id": "c", "start": [-1.6, 1.5, 0.0], "goal": [1.6, 1.5, 0.0], "arrival_time": 7.0,
+             "v_min": 0.5, "v_max": 1.0, "omega_max": 1.5},
+        ],
+        "obstacles": [{"kind": "box", "min": [-0.25, -0.25, 0.0], "max": [0.25, 0.25, 0.0]}],
+    }
+    return scenario.from_dict(doc)
+
+
+OPTIONS = PlannerOptions(field=FieldOptions(seeds=16), slab_count=32)
+
+
+@pytest.fixture(scope="module")
+def prof():
+    return profiling.profile(_small(), "decentralized", OPTIONS)
+
+
+def test_profile_phases_cover_the_wall_time(prof):
+    assert prof["wall_seconds"] > 0 and prof["first_run_seconds"] > 0
+    assert prof["compile_seconds"] >= 0
+    shares = [p["share"] for p in prof["phases"]]
+    assert math.isclose(sum(shares), 1.0, rel_tol=1e-9)
+    assert all(0 <= s <= 1 for s in shares)
+    names = {p["name"] for p in prof["phases"]}
+    assert {"fields", "candidates", "speed_profiles"} <= names
+    # the phases (with "other") add up to the measured wall time
+    assert math.isclose(sum(p["seconds"] for p in prof["phases"]), prof["wall_seconds"], rel_tol=1e-6)
+
+
+def test_profile_reports_kernels(prof):
+    ks = prof["kernels"]
+    assert 1 <= len(ks) <= profiling.TOP_KERNELS
+    assert any(k["calls"] > 0 for k in ks)
+    assert all(k["seconds"] >= 0 and k["calls"] >= 1 for k in ks)
+    assert [k["seconds"] for k in ks] == sorted((k["seconds"] for k in ks), reverse=True)
+    assert 0 < sum(k["share"] for k in ks) <= 1 + 1e-9
+    # kernel time is device time inside the planner's wall time
+    assert 0 < prof["kernel_seconds"] <= prof["wall_seconds"]
+    text = profiling.format_profile(prof)
+    assert "fields" in text and ks[0]["name"][:40] in text
+
+
+def test_onboard_replan_time_and_memory():
+    d = profiling.onboard(_small(), "b", OPTIONS)
+    assert d["agent"] == "b" and d["neighbours"] == 2 and d["threads"] == 1
+    assert math.isfinite(d["wall_seconds"]) and 0 < d["wall_seconds"] < 60
+    assert 0 < d["baseline_rss_bytes"] <= d["peak_rss_bytes"] < 4 * 2**30
+    assert math.isclose(sum(p["share"] for p in d["phases"]), 1.0, rel_tol=1e-9)
+    assert d["solved"], d["reason"]
+    assert d["arrival_time"] <= 7.0 + 1e-9
+    assert "onboard replan of b" in profiling.format_profile(d)
+
+
+def test_onboard_unknown_agent_fails_before_spawning():
+    with pytest.raises(KeyError):
+        profiling.onboard(_small(), "nobody")
+
+
+def test_profile_errors_come_back_as_runtime_errors():
+    with pytest.raises(ValueError):
+        profiling.profile(_small(), "no-such-method")

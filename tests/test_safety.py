@@ -1,0 +1,80 @@
+"""Safety on random scenarios: every plan a planner calls solved passes the independent verifier;
+every other plan is infeasible with a stated reason for a named agent; no planner raises.
+
+30 seeded small planar scenarios (``benchmarks/safety.py``: 2-4 agents, 32/48/64 cells per axis,
+0-3 boxes) x decentralized (information updates every tenth of the horizon), sequential and
+centralized, in this process. ``benchmarks/safety.py --count 200`` runs the full set. The solved
+fraction per method is printed (``pytest -s``); the floors sit well below the measured fractions
+(seeds 0-29: decentralized 0.40, sequential 0.77, centralized 0.70) and guard against a planner that
+turns everything down, which would be safe and useless.
+"""
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "safety.py"
+_spec = importlib.util.spec_from_file_location("benchmarks_safety", _BENCH)
+safety = sys.modules.setdefault(_spec.name, importlib.util.module_from_spec(_spec))
+_spec.loader.exec_module(safety)
+
+SEEDS = range(30)
+FLOOR = {"decentralized": 0.25, "sequential": 0.5, "centralized": 0.45}
+
+
+@pytest.mark.parametrize("method", safety.METHODS)
+def test_random_scenarios_solved_and_verified_or_infeasible_with_reason(method):
+    outcomes = [safety.run_case(seed, method) for seed in SEEDS]
+    s = safety.summary(outcomes)
+    print(f"\n{method}: solved {s['solved_fraction']:.0%}, infeasible with reason {s['infeasible_fraction']:.0%}, "
+          f"violations {s['violations']}, unexplained {s['unexplained']}, errors {s['errors']}, "
+          f"median {s['median_seconds'] or float('nan'):.2f} s ({len(outcomes)} scenarios)")
+    problems = [f"seed {o.seed}: {o.kind}: {o.detail}" for o in outcomes
+                if o.kind in ("violation", "unexplained", "error")]
+    assert not problems, "\n".join(problems)
+    assert s["solved_fraction"] >= FLOOR[method], s
+
+
+def test_judge_calls_a_failed_verification_of_a_solved_plan_a_violation():
+    """The judge itself: a plan marked solved whose agent teleports is a violation, never solved;
+    an infeasible plan without a reason is unexplained."""
+    from taichi_porous import scenario, verify
+
+    doc = safety.case(0)
+    s = scenario.from_dict(doc)
+    t = [round(0.1 * k, 9) for k in range(int(round(s.horizon / 0.1)) + 1)]
+    agents = [{"id": a.id, "positions": [list(a.start)] * (len(t) - 1) + [list(a.goal)], "arrived_at": t[-1],
+               "length": 1.0} for a in s.agents]
+    plan = {"schema": "taichi-porous/plan@1", "scenario": s.name, "method": "x", "status": "solved", "time": t,
+            "agents": agents, "failures": []}
+    kind, detail = safety.judge(s, plan, verify.verify(s, plan))
+    assert kind == "violation" and "speed_max" in detail
+    plan.update(status="infeasible", failures=[{"agent": s.agents[0].id, "reason": " "}])
+    assert safety.judge(s, plan, verify.verify(s, plan))[0] == "unexplained"
+    plan.update(failures=[{"agent": s.agents[0].id, "reason": "covered at t=1"}])
+    assert safety.judge(s, plan, verify.verify(s, plan))[0] == "infeasible"
+
+
+# Found by ``benchmarks/safety.py --count 200`` (seeds outside SEEDS): each must end solved and
+# verified or infeasible with a reason. Strict xfails: remove the mark when fixed.
+_ARRIVAL = ("arrived_at falls between samples and the sampled path reaches the goal only at the next sample "
+            "(1.2 cm off at arrived_at, tolerance 6.25 mm); the segment before is just below v_min")
+_CHORD = ("segments flown at v_min along a curve: the sampled chord is shorter than the arc, 0.49998 m/s < "
+          "v_min (1 - 1e-6)")
+REGRESSIONS = [
+    (43, "decentralized", _ARRIVAL),
+    (178, "centralized", _ARRIVAL),
+    (183, "centralized", "ValueError: LevelSetDensity capacity fixed by the first choices (2 x 77 points); "
+                         "a re-planned path of 80 points exceeds it"),
+    (187, "centralized", _CHORD),
+]
+
+
+@pytest.mark.parametrize("seed, method", [pytest.param(seed, m, marks=pytest.mark.xfail(strict=True, reason=why),
+                                                        id=f"{m}-{seed}") for seed, m, why in REGRESSIONS])
+def test_regressions(seed, method):
+    o = safety.run_case(seed, method)
+    assert o.kind in ("solved", "infeasible"), o.detail
