@@ -155,8 +155,9 @@ def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int 
 
 
 def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
-    """Mark the agent's prediction set for ``fam`` into the occupancy scratch."""
+    """Mark the agent's prediction set for ``fam`` into the occupancy scratch (which it replaces)."""
     if fam.size == 0:
+        ctx.occupancy.clear_scratch()  # an empty set: the scratch must not keep the previous agent's
         return
     t0 = max(state.time, agent.start_time)
     win = windows(fam, ctx.slabs, t0, agent.arrival_time if not state.arrived else t0, agent.v_min, agent.v_max,
