@@ -10,8 +10,8 @@ grid_fields    solid mask and rasteriser buffers; one field solve's host arrays 
 solver         Poisson solver: 5 float64 Krylov vectors on the padded grid, u, kappa, codes; the
                multigrid hierarchy (all levels, from ``multigrid.layouts``); the Darcy-velocity
                buffers (face fluxes, cell velocity)
-occupancy      count grid (int16) + scratch (uint8) over slabs x cells, and the host copies that
-               the decentralized risk field takes of the count grid (int16 + int32 + bool)
+occupancy      count grid (int16) + scratch (uint8) over slabs x cells; the decentralized risk
+               (``Occupancy.occupied_fraction``, one float32 per cell); inspection copies
 streamlines    per cached tracer: padded 4-vector velocity, solid, seeds x max_points x 3 points
 families       candidate families (candidates x vertices x 3 float64) kept per agent, their
                build transients, forbidden (candidates x slabs x vertices) and the speed search
@@ -44,7 +44,6 @@ VERIFY_BYTES_PER_SAMPLE = 640  # plan -> JSON -> lists -> verifier arrays, per a
 TRACER_CACHE = 8  # streamlines.tracer_for keeps this many tracers (one per max_points value)
 FAMILY_COPIES = 4  # streamline points as float64, padded copy, arc lengths, smoothing output
 PATH_EXTENTS = 4.0  # streamlines kept as candidates: at most this many times the sum of the domain's extents
-COUNT_TRANSIENT_BYTES = 2 + 4 + 1  # decentralized risk: count.to_numpy (int16), astype int32, > 0 (bool)
 METHODS = ("decentralized", "sequential", "centralized", "milp")
 
 
@@ -140,10 +139,10 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     darcy = n * (r + 8 + 3 * r) + r * ((nx + 1) * ny * nz + nx * (ny + 1) * nz + z_faces)
     solver = hierarchy + poisson + darcy
 
-    # occupancy: count int16 + scratch u8 on device; decentralized risk copies the count grid
+    # occupancy: count int16 + scratch u8 on device; decentralized risk: fraction + clipped copy
     occupancy = 3 * k * n
     if method == "decentralized" and options.rounds > 1:
-        occupancy += COUNT_TRANSIENT_BYTES * k * n + 8 * n
+        occupancy += 2 * 4 * n
     if options.inspect:
         occupancy += 2 * k * n  # scratch_numpy: u8 copy + bool
 

@@ -406,7 +406,7 @@ _MEASURE = textwrap.dedent("""
     import json, resource
     from taichi_porous import cli, resources, runtime, scenario
     from taichi_porous.bench.scenarios import random_city
-    import taichi_porous.planning.sequential
+    import taichi_porous.planning.sequential, taichi_porous.verify  # code is not the plan's memory
     runtime.init("cpu")
     options = cli._planner_options(64, None, 0.1)
     s = scenario.from_dict(random_city(3, seed=1, cells=(64, 64, 16), towers=6))
@@ -420,8 +420,6 @@ _MEASURE = textwrap.dedent("""
 
 
 @pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="needs Linux /proc for the resident size")
-@pytest.mark.xfail(reason="open: the estimate leaves out Taichi/LLVM working memory (measured 0.16x of the "
-                          "RSS growth of a small plan); the guard is sound only for large grids", strict=False)
 def test_estimate_within_factor_two_of_measured_peak():
     """A real 3D plan (64 x 64 x 16 cells, 3 agents) in a fresh process: the estimate made before
     planning is within a factor of 2 of the peak RSS growth the plan causes. A first identical run
