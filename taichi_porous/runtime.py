@@ -68,6 +68,10 @@ def init(arch: str | None = None, precision: str | None = None, threads: int | N
         log_level=ti.WARN,
         kernel_profiler=os.environ.get("TAICHI_POROUS_PROFILE") == "1",
     )
+    if "TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES" not in os.environ:
+        # Every grid shape instantiates its own kernels; Taichi's 100 MB default evicts (LRU) a
+        # project's kernels after a few scenarios and the next run recompiles them (~200 MiB, seconds).
+        kwargs["offline_cache_max_size_of_files"] = 1 << 30
     if threads:
         kwargs["cpu_max_num_threads"] = int(threads)
     t0 = time.perf_counter()

@@ -420,13 +420,16 @@ _MEASURE = textwrap.dedent("""
 
 
 @pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="needs Linux /proc for the resident size")
-def test_estimate_within_factor_two_of_measured_peak():
+def test_estimate_within_factor_two_of_measured_peak(tmp_path):
     """A real 3D plan (64 x 64 x 16 cells, 3 agents) in a fresh process: the estimate made before
     planning is within a factor of 2 of the peak RSS growth the plan causes. A first identical run
     fills Taichi's offline cache: a cold cache compiles with LLVM, which peaks ~150 MiB higher once
-    per installation (``resources.KERNEL_BYTES`` is the warm figure)."""
+    per installation (``resources.KERNEL_BYTES`` is the warm figure). The cache is the test's own, so
+    what the rest of the suite compiled (and Taichi's LRU eviction of it) does not enter."""
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path / "ticache"))
     for _ in ("fill the kernel cache", "measure"):
-        proc = subprocess.run([sys.executable, "-c", _MEASURE], capture_output=True, text=True, timeout=300)
+        proc = subprocess.run([sys.executable, "-c", _MEASURE], capture_output=True, text=True, timeout=300,
+                              env=env)
         assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads(proc.stdout.strip().splitlines()[-1])
     ratio = m["estimate"]["total"] / m["growth"]
