@@ -357,13 +357,12 @@ REASON = {
 }
 
 
-@pytest.mark.xfail(strict=True, reason="planner reports every single-agent failure as 'own prediction set is "
-                   "empty: no streamline from start to goal is feasible'; the failed condition is not named")
 @pytest.mark.parametrize("case", sorted(REASON))
-def test_single_agent_reason_names_the_failed_condition(tmp_path, case):
+@pytest.mark.parametrize("method", ["decentralized", "sequential", "centralized"])
+def test_single_agent_reason_names_the_failed_condition(tmp_path, case, method):
     """The reason tells the three apart: the deadline (L > v_max (T - t0), Theorem 2), a start in
     solid, a goal that no path reaches."""
-    doc = _infeasible(tmp_path, case, "decentralized")
+    doc = _infeasible(tmp_path, case, method)
     reason = next(f["reason"] for f in doc["failures"] if f["agent"] == CULPRIT[case])
     assert re.search(REASON[case], reason, re.IGNORECASE), reason
 

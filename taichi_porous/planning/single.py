@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 
 from .. import obstacles
 from ..grid import Grid
@@ -87,6 +88,7 @@ class Context:
     inspection: dict = field(default_factory=dict)  # agent id -> dict of AgentInspection fields
     solver_iterations: list = field(default_factory=list)
     solver_residuals: list = field(default_factory=list)
+    components: np.ndarray | None = None  # int labels of the free cells' connected components (lazy)
 
     @staticmethod
     def build(scenario: Scenario, options: PlannerOptions) -> "Context":
@@ -174,7 +176,7 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
     Theorem 2 (own prediction set empty, or covered by the others' at a slab)."""
     t0 = max(state.time, agent.start_time)
     if fam.size == 0:
-        return None, "own prediction set is empty: no streamline from start to goal is feasible"
+        return None, "own prediction set is empty: " + why_no_candidates(ctx, agent, state)
     times, slab_of_step = ctx.slabs.nodes(t0, agent.arrival_time)
     if len(times) > 2 and times[1] - times[0] < 0.5 * ctx.slabs.duration:
         # a sliver of a first step (an event off the slab grid) cannot resolve [v_min, v_max] on
@@ -197,6 +199,32 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
         return None, f"own prediction set covered by the others' at t={t:.2f}s (slab {int(slab_of_step[min(step, len(slab_of_step) - 1)])})"
     return Choice(fam.vertices[best], float(fam.arc_step[best]), float(fam.length[best]), times,
                   prof.node_index[best], float(prof.arrival_time[best])), None
+
+
+def why_no_candidates(ctx: Context, agent: Agent, state: AgentState) -> str:
+    """The first failed condition that leaves ``agent`` without a candidate: the deadline (the
+    straight flight longer than ``v_max (T - t0)``, paper Theorem 2), a start or goal in the solid
+    (obstacles dilated by the clearance and the planner's margin), a goal in another free component
+    than the start, else the limits on the streamlines (turn rate, climb, length)."""
+    t0 = max(state.time, agent.start_time)
+    start, goal = ctx.planar_point(state.position), ctx.planar_point(agent.goal)
+    reach = agent.v_max * (agent.arrival_time - t0)
+    straight = float(np.linalg.norm(goal - start))
+    if straight > reach:
+        return (f"deadline: the straight flight from t={t0:g}s is {straight:.4g} m, more than v_max x "
+                f"(arrival_time - t) = {agent.v_max:g} x {agent.arrival_time - t0:g} = {reach:.4g} m")
+    cells = ctx.grid.cell_of(np.stack([start, goal]))
+    for name, p, c in (("start", start, cells[0]), ("goal", goal, cells[1])):
+        if ctx.solid[tuple(c)]:
+            return (f"{name} {np.round(p, 4).tolist()} lies in solid: inside an obstacle or within "
+                    f"obstacle_clearance ({ctx.scenario.obstacle_clearance:g} m) plus the planner's margin of it")
+    if ctx.components is None:
+        # 26- (8-) connected free components, computed once per run and only on a failure
+        ctx.components = ndimage.label(~ctx.solid, structure=np.ones((3,) * 3, bool))[0]
+    if ctx.components[tuple(cells[0])] != ctx.components[tuple(cells[1])]:
+        return f"goal {np.round(goal, 4).tolist()} is walled in: no obstacle-free path joins it to the start"
+    return (f"no streamline from start to goal meets the turn-rate limit (curvature <= omega_max / v_max = "
+            f"{agent.omega_max / agent.v_max:.3g} /m), the climb limit and the length {reach:.4g} m")
 
 
 def trajectory_windows(ctx: Context, agent: Agent, choice: Choice) -> np.ndarray:
