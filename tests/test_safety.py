@@ -59,22 +59,16 @@ def test_judge_calls_a_failed_verification_of_a_solved_plan_a_violation():
 
 
 # Found by ``benchmarks/safety.py --count 200`` (seeds outside SEEDS): each must end solved and
-# verified or infeasible with a reason. Strict xfails: remove the mark when fixed.
-_ARRIVAL = ("arrived_at falls between samples and the sampled path reaches the goal only at the next sample "
-            "(1.2 cm off at arrived_at, tolerance 6.25 mm); the segment before is just below v_min")
-_CHORD = ("segments flown at v_min along a curve: the sampled chord is shorter than the arc, 0.49998 m/s < "
-          "v_min (1 - 1e-6)")
+# verified or infeasible with a reason.
 REGRESSIONS = [
-    (43, "decentralized", _ARRIVAL),
-    (178, "centralized", _ARRIVAL),
-    (183, "centralized", "ValueError: LevelSetDensity capacity fixed by the first choices (2 x 77 points); "
-                         "a re-planned path of 80 points exceeds it"),
-    (187, "centralized", _CHORD),
+    (43, "decentralized"),  # arrived_at between samples; the sampled path reached the goal one sample later
+    (178, "centralized"),  # the same
+    (183, "centralized"),  # LevelSetDensity capacity fixed by the first choices; a re-planned path was longer
+    (187, "centralized"),  # a turn flown at v_min: the sampled chord is shorter than the arc (verifier floor)
 ]
 
 
-@pytest.mark.parametrize("seed, method", [pytest.param(seed, m, marks=pytest.mark.xfail(strict=True, reason=why),
-                                                        id=f"{m}-{seed}") for seed, m, why in REGRESSIONS])
+@pytest.mark.parametrize("seed, method", REGRESSIONS, ids=[f"{m}-{seed}" for seed, m in REGRESSIONS])
 def test_regressions(seed, method):
     o = safety.run_case(seed, method)
     assert o.kind in ("solved", "infeasible"), o.detail

@@ -85,8 +85,9 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             conflicts += 1
             new, reason = choose(ctx, a, st, static[a.id], forbidden_for(ctx, static[a.id]))
             if new is None:
-                if levelset is None:
-                    levelset = LevelSetDensity(ctx.grid, len(agents), max(c.vertices.shape[0] for c in choices.values()))
+                points = max(c.vertices.shape[0] for c in choices.values())
+                if levelset is None or levelset.max_points < points:  # re-planned paths may be longer
+                    levelset = LevelSetDensity(ctx.grid, len(agents), 2 * points)
                 with ctx.timer.phase("levelset"):
                     risk = _density_risk(ctx, levelset, [choices[b.id] for b in agents if b.id != a.id],
                                          options.risk_gain)

@@ -48,13 +48,20 @@ def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> Pl
             idx = np.maximum.accumulate(np.where(np.isfinite(pos[:, 0]), np.arange(len(t)), 0))
             gap = (np.arange(len(t)) > present[0]) & (np.arange(len(t)) < present[-1]) & ~np.isfinite(pos[:, 0])
             pos[gap] = pos[idx[gap]]
+        arrived_at = st.arrived_at if st.arrived else None
         if st.arrived:
-            after = t > st.arrived_at + 1e-9
+            # motion is linear between samples (the plan contract), so an arrival between two
+            # samples is reached at the next one: report that, unless it would pass the deadline
+            k = min(int(np.searchsorted(t, arrived_at - 1e-9)), len(t) - 1)
+            if t[k] <= a.arrival_time + 1e-9 or t[k] <= arrived_at + 1e-9:
+                arrived_at = float(t[k])
+                pos[k] = ctx.planar_point(st.position)
+            after = t > arrived_at + 1e-9
             pos[after] = np.nan if scn.after_arrival == "remove" else ctx.planar_point(st.position)
         if ctx.grid.planar:
             pos[:, 2] = np.where(np.isfinite(pos[:, 0]), scn.domain.min[2], np.nan)
         seg = np.linalg.norm(np.diff(pos, axis=0), axis=1)
-        agents.append(AgentPlan(a.id, pos, st.arrived_at if st.arrived else None, float(np.nansum(seg))))
+        agents.append(AgentPlan(a.id, pos, arrived_at, float(np.nansum(seg))))
     metrics = {
         "total_length": float(sum(a.length for a in agents)),
         "compute_seconds": float(sum(ctx.timer.seconds.values())),
