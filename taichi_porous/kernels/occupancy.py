@@ -23,6 +23,7 @@ uint8 scratch holding a single agent's marks. Per-agent sets are never stored; a
 is re-marked into the scratch when it is needed (``forbidden``).
 """
 
+import functools
 import math
 
 import numpy as np
@@ -297,3 +298,17 @@ class Occupancy:
                 if own:
                     others -= ti.cast(self.scratch[k, i, j, l], ti.i32)
                 out[c, k, v] = ti.u8(1) if others > 0 else ti.u8(0)
+
+
+@functools.lru_cache(maxsize=None)
+def _occupancy(grid: Grid, slabs: int) -> Occupancy:
+    return Occupancy(grid, slabs)
+
+
+def occupancy_for(grid: Grid, slabs: int) -> Occupancy:
+    """The process's zeroed count grid for (``grid``, ``slabs``), shared by successive plans: Taichi
+    fields are never freed before ``ti.reset``, and each instance compiles its own kernels, so a
+    fresh one per plan grew the process without bound. One plan at a time uses it."""
+    occ = _occupancy(grid, int(slabs))
+    occ.reset()
+    return occ

@@ -108,7 +108,7 @@ class Context:
         radius = max(mark_radius(scenario.separation, arc_step, a.v_max, a.omega_max, scenario.time_step)
                      for a in scenario.agents)
         with timer.phase("allocate"):
-            occupancy = occ.Occupancy(grid, slabs.count)
+            occupancy = occ.occupancy_for(grid, slabs.count)
         return Context(scenario, options, grid, solid, slabs, arc_step, radius, occupancy, timer,
                        inspect=options.inspect)
 
