@@ -46,11 +46,14 @@ def case(seed: int) -> dict:
     return doc
 
 
+YIELD_TO = "priority"  # decentralized: whom an agent avoids (--yield-to)
+
+
 def options(scenario, method: str):
     from taichi_porous.planning.single import PlannerOptions
 
     interval = UPDATE_FRACTION * scenario.horizon if method == "decentralized" else None
-    return PlannerOptions(update_interval=interval)
+    return PlannerOptions(update_interval=interval, yield_to=YIELD_TO)
 
 
 @dataclass(frozen=True)
@@ -135,6 +138,8 @@ def main(argv=None) -> int:
     ap.add_argument("--count", type=int, default=200, help="random scenarios (seeds start..start+count-1)")
     ap.add_argument("--start", type=int, default=0, help="first seed")
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--yield-to", default="priority", choices=["priority", "all"],
+                    help="decentralized: avoid higher-priority agents' prediction sets only, or all (paper)")
     ap.add_argument("--arch", default="cpu", choices=["auto", "cpu", "cuda", "vulkan"])
     ap.add_argument("--json", action="store_true", help="one JSON document on stdout")
     ap.add_argument("--verbose", action="store_true", help="one line per case on stderr (seed, kind, seconds, RSS)")
@@ -144,11 +149,14 @@ def main(argv=None) -> int:
     if unknown or args.count < 1:
         ap.error(f"methods from {', '.join(METHODS)}; count >= 1")
 
+    global YIELD_TO
+    YIELD_TO = args.yield_to
     from taichi_porous import runtime
 
     info = runtime.init(args.arch)
     seeds = range(args.start, args.start + args.count)
-    result = {"arch": info.arch, "threads": info.threads, "seeds": [seeds.start, seeds.stop - 1], "methods": {}}
+    result = {"arch": info.arch, "threads": info.threads, "seeds": [seeds.start, seeds.stop - 1],
+              "yield_to": YIELD_TO, "methods": {}}
     bad = []
     for method in methods:
         warm = warm_up(method)
@@ -159,8 +167,8 @@ def main(argv=None) -> int:
             if o.kind in ("violation", "unexplained", "error"):
                 bad.append(o)
             if args.verbose:
-                print(f"{method} seed {seed}: {o.kind} {o.seconds:.2f} s, max RSS {_max_rss_mib():.0f} MiB",
-                      file=sys.stderr, flush=True)
+                print(f"{method} seed {seed}: {o.kind} {o.seconds:.2f} s, max RSS {_max_rss_mib():.0f} MiB"
+                      + (f": {o.detail[:300]}" if o.detail else ""), file=sys.stderr, flush=True)
             elif sys.stderr.isatty():
                 print(f"\r{method}: {len(outcomes)}/{len(seeds)}", end="", file=sys.stderr, flush=True)
         if sys.stderr.isatty() and not args.verbose:

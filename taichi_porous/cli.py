@@ -67,6 +67,17 @@ def check(scenario_path):
                f"({'planar' if s.planar else '3D'}), horizon {s.horizon:g} s")
 
 
+def _counts(text: str, key: str = "--agents") -> list[int]:
+    """'3,5,10' -> [3, 5, 10]; anything else is an InputError naming ``key``."""
+    try:
+        counts = [int(a) for a in text.split(",")]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        raise InputError("<command line>", key, text, "comma-separated integers >= 1")
+    return counts
+
+
 def _agent_or_fail(s, agent_id, path):
     try:
         return s.agent(agent_id)
@@ -111,12 +122,12 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
                f"arch {info.arch}; total {time.perf_counter() - t0:.2f} s -> {out}")
 
 
-def _planner_options(seeds, update_interval, slack, inspect=False):
+def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority"):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
     return PlannerOptions(field=FieldOptions(seeds=seeds), update_interval=update_interval, family_slack=slack,
-                          inspect=inspect)
+                          inspect=inspect, yield_to=yield_to)
 
 
 def run_plan(s, method, options, progress=None, priority_order=None):
@@ -129,7 +140,7 @@ def run_plan(s, method, options, progress=None, priority_order=None):
     from . import __version__, runtime, verify
 
     planner = import_module(f"taichi_porous.planning.{method}").plan
-    if method == "sequential":
+    if method in ("sequential", "decentralized"):
         planner = partial(planner, order=priority_order)
     t0 = time.perf_counter()
     result = planner(s, options, progress=progress)
@@ -189,7 +200,10 @@ def _summary(plan, report) -> str:
               help="Seconds between information updates (decentralized).")
 @click.option("--seeds", type=click.IntRange(4, 100000), default=64, show_default=True)
 @click.option("--family-slack", type=click.FloatRange(0, 10), default=0.1, show_default=True)
-@click.option("--priority-order", default=None, help="Sequential: comma-separated agent ids, highest first.")
+@click.option("--priority-order", default=None,
+              help="Sequential, and decentralized with --yield-to priority: comma-separated agent ids, highest first.")
+@click.option("--yield-to", type=click.Choice(["priority", "all"]), default="priority", show_default=True,
+              help="Decentralized: avoid the prediction sets of higher-priority agents only, or of all (paper).")
 @click.option("--rerun", "rrd_path", type=click.Path(dir_okay=False), default=None, help="Write a rerun recording.")
 @click.option("--png", "png_path", type=click.Path(dir_okay=False), default=None, help="Write a PNG summary.")
 @click.option("--data-dir", type=click.Path(file_okay=False, exists=True), default=None,
@@ -198,8 +212,8 @@ def _summary(plan, report) -> str:
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
-def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, rrd_path,
-         png_path, data_dir, max_memory, quiet, arch, precision):
+def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, yield_to,
+         rrd_path, png_path, data_dir, max_memory, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
     from . import resources
 
@@ -212,7 +226,8 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
 
     progress = None if quiet else _progress()
     order = priority_order.split(",") if priority_order else None
-    options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path))
+    options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
+                               yield_to=yield_to)
     p, report, inspection = run_plan(s, method, options, progress, order)
     if progress:
         progress.done()
@@ -349,11 +364,7 @@ def bench_plan(agents, seed, update_interval, as_json, arch):
     """Decentralized planning on a random 128x128x32 city: time per phase and peak memory per N."""
     from .bench import plan as bench_plan_mod
 
-    try:
-        counts = [int(a) for a in agents.split(",")]
-    except ValueError:
-        raise InputError("<command line>", "--agents", agents, "comma-separated integers") from None
-    r = bench_plan_mod.run(counts, seed, update_interval, arch)
+    r = bench_plan_mod.run(_counts(agents), seed, update_interval, arch)
     if as_json:
         click.echo(json.dumps(r))
         return
@@ -394,16 +405,20 @@ def reproduce():
 @click.option("--agents", default="3,5,10", show_default=True)
 @click.option("--trials", type=click.IntRange(1, 1000), default=25, show_default=True)
 @click.option("--seed", type=int, default=0)
+@click.option("--milp-time-limit", type=click.FloatRange(min=0, min_open=True), default=60.0, show_default=True,
+              help="Seconds per MILP solve (HiGHS); a capped solve reports its gap.")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def reproduce_table1(agents, trials, seed, as_json, arch):
+def reproduce_table1(agents, trials, seed, milp_time_limit, as_json, arch):
     """Centralized PDE planner vs the MILP optimum (normalized cost, solve times)."""
+    counts = _counts(agents)
     _init(arch)
     from . import reproduce as rep
 
-    r = rep.table1([int(a) for a in agents.split(",")], trials, seed)
+    r = rep.table1(counts, trials, seed, milp_time_limit, progress=lambda m: click.echo(m, err=True))
     click.echo(json.dumps(r) if as_json else rep.format_rows(
-        r["rows"], ["agents", "trials", "both_solved", "normalized_cost", "milp_seconds", "pde_seconds", "paper"]))
+        r["rows"], ["agents", "trials", "both_solved", "normalized_cost", "milp_seconds", "pde_seconds", "paper"])
+        + f"\nPDE faster than the MILP from N = {r['crossover_agents']} on (of the N run)")
 
 
 @reproduce.command(name="table3")

@@ -37,7 +37,7 @@ def _mission_time(p) -> float:
 def table1(agents=(3, 5, 10), trials: int = 25, seed: int = 0, milp_time_limit: float = 60.0, progress=None) -> dict:
     rows = []
     for n in agents:
-        ratios, t_milp, t_pde, solved = [], [], [], 0
+        ratios, t_milp, t_pde, gaps, solved = [], [], [], [], 0
         for k in range(trials):
             s = scenario_mod.from_dict(random_planar(n, seed=seed * 1000 + 97 * n + k, boxes=0))
             if progress:
@@ -49,12 +49,19 @@ def table1(agents=(3, 5, 10), trials: int = 25, seed: int = 0, milp_time_limit: 
             if pde.status == "solved" and milp.status == "solved":
                 solved += 1
                 ratios.append(pde.metrics["total_length"] / milp.metrics["total_length"])
+                gap = milp.metrics.get("milp", {}).get("certified_gap")
+                if gap is not None:
+                    gaps.append(gap)
         rows.append({"agents": n, "trials": trials, "both_solved": solved,
                      "normalized_cost": float(np.median(ratios)) if ratios else None,
                      "normalized_cost_mean": float(np.mean(ratios)) if ratios else None,
+                     "milp_certified_gap": float(np.median(gaps)) if gaps else None,
                      "milp_seconds": float(np.median(t_milp)), "pde_seconds": float(np.median(t_pde)),
                      "paper": PAPER_TABLE1.get(n, {})})
-    return {"rows": rows}
+    # the smallest N from which on the PDE planner's median time stays below the MILP's
+    crossover = next((r["agents"] for i, r in enumerate(rows)
+                      if all(q["pde_seconds"] < q["milp_seconds"] for q in rows[i:])), None)
+    return {"rows": rows, "crossover_agents": crossover, "milp_time_limit": milp_time_limit}
 
 
 def table3(intervals=(1, 2, 3, 4), progress=None) -> dict:

@@ -14,9 +14,9 @@ from taichi_porous.planning import centralized
 from conftest import SCENARIOS
 
 
-def _plan(name, method, update_interval=None, **kw):
+def _plan(name, method, update_interval=None, yield_to="priority", **kw):
     s = scenario.load(SCENARIOS / f"{name}.toml")
-    p, report, _ = run_plan(s, method, _planner_options(64, update_interval, 0.1), None, **kw)
+    p, report, _ = run_plan(s, method, _planner_options(64, update_interval, 0.1, yield_to=yield_to), None, **kw)
     return s, p, report
 
 
@@ -52,16 +52,20 @@ def test_decentralized_without_updates_reports_theorem2_condition():
     s, p, report = _plan("paper-fig6", "decentralized", None)
     assert p.status == "infeasible"
     reasons = " ".join(f["reason"] for f in p.failures)
-    assert "covered by the others'" in reasons and "t=" in reasons
+    assert "covered by the" in reasons and "t=" in reasons
 
 
 def test_fig11_pair_behaviour():
     """Fig. 11: the two paths cross where both agents arrive at the same time at any admissible
-    speed. Without updates the prediction sets cover each other; we test exactly that (and record
-    the outcome with 1 s updates, which does not resolve it in this implementation either)."""
-    s, p, _ = _plan("paper-fig11", "decentralized", None)
+    speed. Under the paper's rule (each avoids the other's set) and without updates the sets
+    cover each other, as the paper reports; with 1 s updates (paper section 8.2) the pair is
+    planned. By priority one agent yields to the other: solved without updates too."""
+    s, p, _ = _plan("paper-fig11", "decentralized", None, yield_to="all")
     assert p.status == "infeasible"
     assert any("covered" in f["reason"] for f in p.failures)
+    for update_interval, rule in ((1.0, "all"), (None, "priority"), (1.0, "priority")):
+        s, p, report = _plan("paper-fig11", "decentralized", update_interval, yield_to=rule)
+        assert p.status == "solved" and report.ok, (update_interval, rule, p.failures)
 
 
 def test_emergency_landing_experiment():

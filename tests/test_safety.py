@@ -72,3 +72,14 @@ REGRESSIONS = [
 def test_regressions(seed, method):
     o = safety.run_case(seed, method)
     assert o.kind in ("solved", "infeasible"), o.detail
+
+
+def test_arrived_low_priority_agent_is_avoided(monkeypatch):
+    """Seed 52 with 0.1 s slabs: a1 and a2 arrive before the update at t = 2 s and hold their
+    goals; a0, of higher priority, replans through a1's goal unless an agent that holds its goal
+    ranks above every flying one (it did: separation 0.106 m of 0.2)."""
+    from dataclasses import replace
+
+    monkeypatch.setattr(safety, "options", lambda s, m, base=safety.options: replace(base(s, m), slab_count=200))
+    o = safety.run_case(52, "decentralized")
+    assert o.kind in ("solved", "infeasible"), o.detail

@@ -6,6 +6,14 @@ prediction set identically. Each agent picks a trajectory from its own family, w
 the prediction set the others computed for it, and avoids the others' prediction sets over the
 commit window [t_u, t_u + update_interval]: separation holds window by window whenever every agent
 finds a plan. Without updates the commit window is the whole horizon.
+
+Whom an agent avoids (``PlannerOptions.yield_to``): with "all" (paper Algorithm 2) every other
+agent's prediction set, so two agents whose sets overlap can block each other; with "priority" (the
+default) only those of higher priority (the scenario's ``priority``, then file order, or
+``order``), and an agent that has arrived and holds its goal above all that still fly. One side per
+pair suffices: the lower agent flies outside the higher one's set dilated by the separation, and the
+higher one flies inside its own set, so the pair stays separated. The order is shared information,
+so the plan stays decentralized.
 """
 from __future__ import annotations
 
@@ -15,8 +23,12 @@ import numpy as np
 
 from ..scenario import Scenario
 from .result import PlanResult, assemble
+from .sequential import priority_order
 from .single import (AgentState, Context, PlannerOptions, choose, family, forbidden_for, goals_known_to_others,
-                     mark, record_prediction)
+                     mark, meets_others, record_prediction)
+
+
+_REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
 
 
 def _shared_family(ctx, agent, state, risk=None):
@@ -58,8 +70,12 @@ def land(ctx: Context, agent, state: AgentState, event):
                    start_time=start, v_max=v_max, v_min=min(agent.v_min, v_max))
 
 
-def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None) -> PlanResult:
+def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None, order=None) -> PlanResult:
+    if options.yield_to not in ("priority", "all"):
+        raise ValueError(f"yield_to must be 'priority' or 'all', not {options.yield_to!r}")
     ctx = Context.build(scenario, options)
+    by_priority = options.yield_to == "priority"
+    rank = {a.id: r for r, a in enumerate(priority_order(scenario, order))}
     agents = list(scenario.agents)
     step = scenario.time_step
     horizon = scenario.horizon
@@ -88,6 +104,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         for s in states.values():
             s.time = t_u
         commit_end_slab = ctx.slabs.index(t_end - 1e-9) + 1
+        lookahead_end_slab = ctx.slabs.index(min(t_end + (interval or 0.0), horizon) - 1e-9) + 1
         # the near future whose prediction sets steer the fields: commit window and the next one
         look = options.risk_lookahead or max(2 * (interval or horizon), 0.25 * horizon)
         risk_end_slab = min(ctx.slabs.index(t_u + look - 1e-9) + 1, ctx.slabs.count)
@@ -112,6 +129,10 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round {r + 1}: field {a.id}")
                 with ctx.timer.phase("aggregation"):
                     mark(ctx, a, states[a.id], shared[a.id])
+                    if False and not meets_others(ctx, a, states[a.id], shared[a.id], ctx.slabs.index(t_u),
+                                                           risk_end_slab):
+                        ctx.occupancy.clear_scratch()  # nothing to steer around: keep the family (no solve)
+                        continue
                     ctx.occupancy.add_scratch(-1)
                     ctx.occupancy.clear_scratch()
                     risk = _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
@@ -126,25 +147,57 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             mark(ctx, a, states[a.id], shared[a.id])
             record_prediction(ctx, a)
         ctx.occupancy.clear_scratch()
-        choices = {}
-        for a in active:
-            st = states[a.id]
-            if st.arrived:
-                continue
-            say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s: speed profile {a.id}")
-            with ctx.timer.phase("prediction_sets"):
-                ctx.occupancy.clear_scratch()
-                mark(ctx, a, st, shared[a.id])
-                fam = own[a.id]
-                forbidden = forbidden_for(ctx, fam)
-                ctx.occupancy.clear_scratch()
-            if interval:  # hard only over the commit window; without updates, over the whole flight
-                forbidden[:, commit_end_slab:] = False
-            choice, reason = choose(ctx, a, st, fam, forbidden)
-            if choice is None:
-                failures.append({"agent": a.id, "time": round(t_u, 6), "reason": reason})
-                continue
-            choices[a.id] = choice
+        # by priority, an agent whose set is covered by higher ones moves to the top and the epoch's
+        # choices are made again (a deterministic function of shared information, like the rest)
+        for _ in range(_REORDERS + 1 if by_priority else 1):
+            choices, epoch_failures = {}, []
+            if by_priority:
+                # an agent holding at its goal cannot give way: it ranks above every flying one
+                active.sort(key=lambda a: (not states[a.id].arrived, rank[a.id]))
+                ctx.occupancy.reset()  # from here on the count holds the sets of the agents already placed
+            for a in active:
+                st = states[a.id]
+                if not st.arrived:
+                    say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s: speed profile {a.id}")
+                    with ctx.timer.phase("prediction_sets"):
+                        ctx.occupancy.clear_scratch()
+                        if not by_priority:
+                            mark(ctx, a, st, shared[a.id])
+                        fam = own[a.id]
+                        forbidden = forbidden_for(ctx, fam, own=not by_priority)
+                        ctx.occupancy.clear_scratch()
+                    choice = None
+                    if interval:
+                        # hard only over the commit window (without updates, over the whole flight);
+                        # first try to keep clear over the next window as well, so that the next
+                        # update does not start from a position the others' sets already cover
+                        ahead = forbidden.copy()
+                        ahead[:, lookahead_end_slab:] = False
+                        choice, _ = choose(ctx, a, st, fam, ahead)
+                        forbidden[:, commit_end_slab:] = False
+                    if choice is None:
+                        choice, reason = choose(ctx, a, st, fam, forbidden)
+                    if choice is None:
+                        if by_priority:
+                            reason = reason.replace("covered by the others'", "covered by the higher-priority agents'")
+                        epoch_failures.append({"agent": a.id, "time": round(t_u, 6), "reason": reason})
+                        if by_priority:
+                            break
+                        continue
+                    choices[a.id] = choice
+                if by_priority:
+                    with ctx.timer.phase("prediction_sets"):
+                        mark(ctx, a, st, shared[a.id])
+                        ctx.occupancy.add_scratch(+1)
+                        ctx.occupancy.clear_scratch()
+            if not epoch_failures or not by_priority:
+                break
+            blocked = epoch_failures[0]["agent"]
+            flying = [a.id for a in active if not states[a.id].arrived]
+            if own[blocked].size == 0 or flying[0] == blocked:
+                break  # its own set is empty, or nobody flying ranks above it: no order helps
+            rank[blocked] = min(rank.values()) - 1
+        failures.extend(epoch_failures)
         if failures:
             break
         for a in active:
@@ -167,6 +220,9 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             break
 
     unfinished = [a.id for a in agents if not states[a.id].arrived and not any(f["agent"] == a.id for f in failures)]
+    stopped = sorted({f["agent"] for f in failures})
     for aid in unfinished:
-        failures.append({"agent": aid, "time": horizon, "reason": "did not reach its goal by the horizon"})
+        why = (f"not planned past t={failures[0]['time']:g}s: planning stopped at the failure of {', '.join(stopped)}"
+               if failures else "did not reach its goal by the horizon")
+        failures.append({"agent": aid, "time": failures[0]["time"] if failures else horizon, "reason": why})
     return assemble(ctx, "decentralized", pieces, states, failures)

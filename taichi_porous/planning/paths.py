@@ -27,6 +27,7 @@ class Family:
     arc_step: np.ndarray
     length: np.ndarray
     goal_index: np.ndarray
+    note: str = ""  # why an empty family is empty
 
     def stretch(self) -> tuple[float, float]:
         """(min, max) over the family of segment length / arc_step. The kernels index arc length by
@@ -44,13 +45,14 @@ class Family:
 
     def take(self, idx) -> "Family":
         idx = np.asarray(idx, int)
-        return Family(self.vertices[idx], self.arc_step[idx], self.length[idx], self.goal_index[idx])
+        return Family(self.vertices[idx], self.arc_step[idx], self.length[idx], self.goal_index[idx], self.note)
 
     @staticmethod
     def concat(families) -> "Family":
+        notes = "; ".join(f.note for f in families if f.note)
         families = [f for f in families if f.size]
         if not families:
-            return Family.empty()
+            return Family.empty(notes)
         p = max(f.vertices.shape[1] for f in families)
         return Family(np.concatenate([resample(f.vertices, p) for f in families]),
                       np.concatenate([f.length / (p - 1) for f in families]),
@@ -58,8 +60,8 @@ class Family:
                       np.concatenate([f.goal_index for f in families]))
 
     @staticmethod
-    def empty() -> "Family":
-        return Family(np.zeros((0, 2, 3)), np.zeros(0), np.zeros(0), np.zeros(0, int))
+    def empty(note: str = "") -> "Family":
+        return Family(np.zeros((0, 2, 3)), np.zeros(0), np.zeros(0), np.zeros(0, int), note)
 
     @staticmethod
     def stationary(point) -> "Family":
@@ -152,15 +154,32 @@ def turn_onto(v: np.ndarray, heading, radius: float) -> tuple[np.ndarray, np.nda
     """Prefix each (C, P, 3) uniform path with a turn from ``heading`` (3,) at the start.
 
     Replaces the first stretch of each path by a circular arc of ``radius`` leaving the start on
-    the heading and a straight tangent line to a join point about 2.5 radii along the path (a
-    Dubins-style CS curve, in the plane of the heading and the join point). Returns the new paths
-    (C, P, 3), resampled, and a (C,) bool of those for which the construction exists.
+    the heading and a straight tangent line to a join point on the path (a Dubins-style CS curve,
+    in the plane of the heading and the join point). The join point is the nearest of about 2.5,
+    4, 6 and 9 radii along the path (at most its end) that lies outside the turning
+    circle. Returns the new paths (C, P, 3), resampled, and a (C,) bool of those for which the
+    construction exists.
     """
     c, p, _ = v.shape
-    ds = float(np.mean(np.linalg.norm(np.diff(v, axis=1), axis=-1)))
+    # paths of one family share P but not their length: vertex spacing per path
+    ds = np.maximum(np.linalg.norm(np.diff(v, axis=1), axis=-1).mean(axis=1), 1e-12)  # (C,)
     h = np.asarray(heading, float)
     h = h / max(np.linalg.norm(h), 1e-12)
-    j = int(min(max(2, round(2.5 * radius / max(ds, 1e-12))), p // 2))
+    out = v.copy()
+    done = np.zeros(c, bool)
+    for k in (2.5, 4.0, 6.0, 9.0):
+        join = np.clip(np.round(k * radius / ds).astype(int), 2, p - 1)
+        for j in np.unique(join[~done]):
+            sel = np.flatnonzero((join == j) & ~done)
+            bent, feasible = _turn_at(v[sel], h, radius, ds[sel], int(j))
+            out[sel[feasible]] = bent[feasible]
+            done[sel[feasible]] = True
+    return out, done
+
+
+def _turn_at(v, h, radius, ds, j):
+    """``turn_onto`` with the join at vertex ``j`` (ds: (C,) vertex spacing, m): (paths (C, P, 3), feasible (C,))."""
+    p = v.shape[1]
     p0 = v[:, 0]
     d = v[:, j] - p0
     qx = d @ h
@@ -174,15 +193,13 @@ def turn_onto(v: np.ndarray, heading, radius: float) -> tuple[np.ndarray, np.nda
     phi = np.mod(phi, 2 * np.pi)
     phi = np.where(qy < 1e-9 * radius, 0.0, phi)  # already on the heading: no turn
     feasible &= phi <= np.pi
-    n_arc = max(2, int(np.ceil(np.pi * radius / ds)))
+    n_arc = max(2, int(np.ceil(np.pi * radius / float(ds.min()))))
     u = np.linspace(0, 1, n_arc)[None, :] * phi[:, None]
     arc = p0[:, None] + radius * (np.sin(u)[..., None] * h + (1 - np.cos(u))[..., None] * e2[:, None])
     n_line = max(2, j)
     w = np.linspace(0, 1, n_line)[None, :, None]
     line = arc[:, -1:] * (1 - w) + v[:, j:j + 1] * w
-    out = np.concatenate([arc, line[:, 1:], v[:, j + 1:]], axis=1)
-    out = resample(out, p)
-    return np.where(feasible[:, None, None], out, v), feasible
+    return resample(np.concatenate([arc, line[:, 1:], v[:, j + 1:]], axis=1), p), feasible
 
 
 def smooth(v: np.ndarray, curvature_max: float, slope_max: float | None, *, heading=None,
@@ -203,23 +220,30 @@ def smooth(v: np.ndarray, curvature_max: float, slope_max: float | None, *, head
         h = np.asarray(heading, float)
         h = h / max(np.linalg.norm(h), 1e-12)
     best = v.copy()
-    ok = np.zeros(c, bool)
+    ok = _within_limits(v, h, ds, curvature_max, slope_max)  # the least smoothing may be none
     for sigma in sigmas:
         if sigma * radius > 0.5 * ds * p and ok.any():
             break  # wider than half the path: nothing left to gain
         out = _gaussian(v, max(sigma * radius / max(ds, 1e-12), 0.5), h)
         for _ in range(2):
             out = resample(out, p)
-        chk = out if h is None else np.concatenate([out[:, :1] - h * ds, out], axis=1)
-        good = turn_curvature(chk).max(axis=1) <= 0.99 * curvature_max
-        if slope_max is not None:
-            good &= slope(out).max(axis=1) <= 0.99 * slope_max
+        good = _within_limits(out, h, ds, curvature_max, slope_max)
         new = good & ~ok
         best[new] = out[new]
         ok |= good
         if ok.all():
             break
     return best, ok
+
+
+def _within_limits(v, heading, ds, curvature_max, slope_max):
+    """(C,) bool: curvature (counting the turn from ``heading`` onto the first segment) and slope
+    within 99 % of their limits."""
+    chk = v if heading is None else np.concatenate([v[:, :1] - heading * ds, v], axis=1)
+    good = turn_curvature(chk).max(axis=1) <= 0.99 * curvature_max
+    if slope_max is not None:
+        good &= slope(v).max(axis=1) <= 0.99 * slope_max
+    return good
 
 
 def dedupe(v: np.ndarray, length: np.ndarray, tol: float) -> np.ndarray:
@@ -253,7 +277,7 @@ def build_family(grid: Grid, solid: np.ndarray, points: np.ndarray, reached: np.
     """
     lines = points[reached]
     if lines.shape[0] == 0:
-        return Family.empty()
+        return Family.empty(f"none of the {len(reached)} streamlines reached the goal")
     start = np.asarray(start, float)[None, None, :]
     goal = np.asarray(goal, float)[None, None, :]
     c = lines.shape[0]
@@ -262,23 +286,22 @@ def build_family(grid: Grid, solid: np.ndarray, points: np.ndarray, reached: np.
     last = np.isfinite(full[..., 0]).sum(axis=1)
     full[np.arange(c), last] = goal[0, 0]
     rough = np.nanmax(arc_lengths(full), axis=1)
-    # drop what the family bound will drop anyway before the costly steps (smoothing only shortens,
-    # by a few percent at most), then near-duplicates
+    # the family bound drops long paths anyway: the costly steps run first on the shortest (smoothing
+    # shortens by a few percent at most), and on the longer ones only if none of those survives
     short = rough <= (1.0 + slack) * rough.min() * 1.05 + arc_step
-    full, rough = full[short], rough[short]
-    count = int(np.ceil(np.max(rough) / arc_step)) + 1
-    v = resample(full, max(count, 3))
-    v = v[dedupe(v, rough, 0.25 * min(grid.spacing[: grid.ndim]))]
-    turnable = np.ones(v.shape[0], bool)
-    if heading is not None:
-        v, turnable = turn_onto(v, heading, 1.05 / curvature_max)
-    v, ok = smooth(v, curvature_max, slope_max, heading=heading)
-    ok &= turnable
-    length = np.nanmax(arc_lengths(v), axis=1)
-    ok &= ~in_solid(grid, solid, v) & (length <= max_length)
-    v, length = v[ok], length[ok]
+    fails = np.zeros(4, int)  # turn onto the heading, curvature / climb, solid, length
+    for tier in (short, ~short & (rough <= 1.05 * max_length + arc_step)):
+        if not tier.any():
+            continue
+        v, length, why = _feasible(grid, solid, full[tier], rough[tier], arc_step, curvature_max, slope_max,
+                                   max_length, heading)
+        fails += why
+        if v.shape[0]:
+            break
     if v.shape[0] == 0:
-        return Family.empty()
+        return Family.empty(f"of {c} streamlines reaching the goal, {fails[0]} cannot turn onto the current "
+                            f"heading, {fails[1]} exceed the curvature or climb limit, {fails[2]} cross the "
+                            f"solid, {fails[3]} are longer than {max_length:.4g} m")
     keep = length <= (1.0 + slack) * length.min()
     v, length = v[keep], length[keep]
     idx = dedupe(v, length, 0.5 * min(grid.spacing[: grid.ndim]))[:max_candidates]
@@ -287,3 +310,26 @@ def build_family(grid: Grid, solid: np.ndarray, points: np.ndarray, reached: np.
         v = resample(v, v.shape[1])
     length = np.nanmax(arc_lengths(v), axis=1)
     return Family(v, length / (v.shape[1] - 1), length, np.full(len(idx), goal_index, int))
+
+
+def _feasible(grid, solid, full, rough, arc_step, curvature_max, slope_max, max_length, heading):
+    """Resample, de-duplicate, turn onto ``heading``, smooth and check ``full`` (C, S, 3) polylines:
+    -> (kept (C', P, 3), their lengths, failure counts (turn, curvature/climb, solid, length)),
+    each path counted under its first failed test."""
+    count = int(np.ceil(np.max(rough) / arc_step)) + 1
+    v = resample(full, max(count, 3))
+    v = v[dedupe(v, rough, 0.25 * min(grid.spacing[: grid.ndim]))]
+    turnable = np.ones(v.shape[0], bool)
+    if heading is not None:
+        v, turnable = turn_onto(v, heading, 1.05 / curvature_max)
+    v, smooth_ok = smooth(v, curvature_max, slope_max, heading=heading)
+    length = np.nanmax(arc_lengths(v), axis=1)
+    clear = ~in_solid(grid, solid, v)
+    short = length <= max_length
+    tests = (turnable, smooth_ok, clear, short)
+    passed = np.ones(v.shape[0], bool)
+    fails = []
+    for t in tests:
+        fails.append(int((passed & ~t).sum()))
+        passed &= t
+    return v[passed], length[passed], np.array(fails)

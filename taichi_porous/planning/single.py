@@ -31,6 +31,9 @@ class PlannerOptions:
     risk_gain: float = 3.0
     risk_lookahead: float | None = None  # s of others' prediction sets that steer a field (default: 2 updates or a quarter of the horizon)
     inspect: bool = False  # collect fields, streamlines and prediction sets for the viewer
+    # decentralized: whom an agent avoids. "priority": the prediction sets of higher-priority agents
+    # only (one side of each pair suffices for separation); "all": every other agent's (the paper's)
+    yield_to: str = "priority"
 
 
 @dataclass
@@ -161,12 +164,31 @@ def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
     if fam.size == 0:
         ctx.occupancy.clear_scratch()  # an empty set: the scratch must not keep the previous agent's
         return
-    t0 = max(state.time, agent.start_time)
-    win = windows(fam, ctx.slabs, t0, agent.arrival_time if not state.arrived else t0, agent.v_min, agent.v_max,
-                  ctx.scenario.after_arrival, present_from=state.time if state.airborne else None)
     p = fam.vertices.shape[1]
     arc = (fam.arc_step[:, None] * np.arange(p)[None, :]).astype(np.float32)
-    ctx.occupancy.mark(fam.vertices.astype(np.float32), np.full(fam.size, p, np.int32), arc, win, ctx.radius)
+    ctx.occupancy.mark(fam.vertices.astype(np.float32), np.full(fam.size, p, np.int32), arc,
+                       family_windows(ctx, agent, state, fam), ctx.radius)
+
+
+def family_windows(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> np.ndarray:
+    """(C, K, 2) arc windows (m) of ``fam`` flown from ``state`` at any admissible speed."""
+    t0 = max(state.time, agent.start_time)
+    return windows(fam, ctx.slabs, t0, agent.arrival_time if not state.arrived else t0, agent.v_min, agent.v_max,
+                   ctx.scenario.after_arrival, present_from=state.time if state.airborne else None)
+
+
+def meets_others(ctx: Context, agent: Agent, state: AgentState, fam: Family, first_slab: int, last_slab: int) -> bool:
+    """Whether a candidate of ``fam``, inside its own arc windows (one vertex spacing wider), may stand
+    in a cell of the others' prediction sets during slabs [first_slab, last_slab). The scratch holds
+    ``fam``'s own marks and the count grid includes them."""
+    if fam.size == 0 or last_slab <= first_slab:
+        return False
+    marked = forbidden_for(ctx, fam)[:, first_slab:last_slab]  # (C, K', P)
+    win = family_windows(ctx, agent, state, fam)[:, first_slab:last_slab]  # (C, K', 2)
+    step = fam.arc_step[:, None, None]
+    arc = step * np.arange(fam.vertices.shape[1])[None, None, :]
+    inside = (arc >= win[..., :1] - step) & (arc <= win[..., 1:] + step)
+    return bool((marked & inside).any())
 
 
 def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden: np.ndarray):
@@ -176,7 +198,7 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
     Theorem 2 (own prediction set empty, or covered by the others' at a slab)."""
     t0 = max(state.time, agent.start_time)
     if fam.size == 0:
-        return None, "own prediction set is empty: " + why_no_candidates(ctx, agent, state)
+        return None, "own prediction set is empty: " + why_no_candidates(ctx, agent, state, fam)
     times, slab_of_step = ctx.slabs.nodes(t0, agent.arrival_time)
     if len(times) > 2 and times[1] - times[0] < 0.5 * ctx.slabs.duration:
         # a sliver of a first step (an event off the slab grid) cannot resolve [v_min, v_max] on
@@ -201,7 +223,7 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
                   prof.node_index[best], float(prof.arrival_time[best])), None
 
 
-def why_no_candidates(ctx: Context, agent: Agent, state: AgentState) -> str:
+def why_no_candidates(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> str:
     """The first failed condition that leaves ``agent`` without a candidate: the deadline (the
     straight flight longer than ``v_max (T - t0)``, paper Theorem 2), a start or goal in the solid
     (obstacles dilated by the clearance and the planner's margin), a goal in another free component
@@ -223,8 +245,9 @@ def why_no_candidates(ctx: Context, agent: Agent, state: AgentState) -> str:
         ctx.components = ndimage.label(~ctx.solid, structure=np.ones((3,) * 3, bool))[0]
     if ctx.components[tuple(cells[0])] != ctx.components[tuple(cells[1])]:
         return f"goal {np.round(goal, 4).tolist()} is walled in: no obstacle-free path joins it to the start"
-    return (f"no streamline from start to goal meets the turn-rate limit (curvature <= omega_max / v_max = "
-            f"{agent.omega_max / agent.v_max:.3g} /m), the climb limit and the length {reach:.4g} m")
+    return (f"no candidate path (curvature <= omega_max / v_max = {agent.omega_max / agent.v_max:.3g} /m"
+            + (f", slope <= climb_max / v_max = {agent.climb_max / agent.v_max:.3g}" if agent.climb_max else "")
+            + f", length <= {reach:.4g} m)" + (f": {fam.note}" if fam.note else ""))
 
 
 def trajectory_windows(ctx: Context, agent: Agent, choice: Choice) -> np.ndarray:
@@ -250,12 +273,13 @@ def mark_choice(ctx: Context, agent: Agent, choice: Choice) -> None:
                        trajectory_windows(ctx, agent, choice), ctx.radius)
 
 
-def forbidden_for(ctx: Context, fam: Family) -> np.ndarray:
-    """(C, K, P) bool: vertex cells marked by others (count minus the scratch) per slab."""
+def forbidden_for(ctx: Context, fam: Family, own: bool = True) -> np.ndarray:
+    """(C, K, P) bool: vertex cells marked by others per slab: count minus the scratch (``own``: the
+    scratch holds the agent's own set, which the count includes), or the count (the agent is not in it)."""
     if fam.size == 0:
         return np.zeros((0, ctx.slabs.count, 2), bool)
     return ctx.occupancy.forbidden(fam.vertices.astype(np.float32),
-                                   np.full(fam.size, fam.vertices.shape[1], np.int32), True)
+                                   np.full(fam.size, fam.vertices.shape[1], np.int32), own)
 
 
 def record_prediction(ctx: Context, agent: Agent) -> None:
