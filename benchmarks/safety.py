@@ -128,9 +128,9 @@ def summary(outcomes: list[Outcome]) -> dict:
 
 
 def _max_rss_mib() -> float:
-    import resource
+    from taichi_porous.resources import peak_rss_bytes
 
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    return peak_rss_bytes() / 2**20
 
 
 def main(argv=None) -> int:

@@ -14,7 +14,7 @@ every launch, which makes the profiled wall time an upper bound of an unprofiled
 shared information alone (starts, goals or goal candidates, deadlines, limits, map) it rebuilds every
 other agent's candidate family and prediction set, aggregates them into the count grid, then builds
 its own family and picks its trajectory. It runs on the CPU with one thread in a spawned process and
-reports wall time (warm, and the first run apart) and peak resident memory (``ru_maxrss``, which
+reports wall time (warm, and the first run apart) and peak resident memory (``resources.peak_rss_bytes``, which
 includes the interpreter, numpy, Taichi and its compiler; the resident size right after
 initialisation is given as ``baseline_rss_bytes``). It replays the first family round of
 ``planning.decentralized`` (families from the map alone); ``PlannerOptions.rounds`` > 1 re-solves every
@@ -27,8 +27,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import re
-import resource
-import sys
 import time
 import traceback
 
@@ -40,13 +38,10 @@ _RECORD = re.compile(r"^(?P<kernel>.+?)_c\d+_(?P<instance>\d+)(?:_kernel_(?P<tas
 
 
 # ------------------------------------------------------------------------------------ helpers
-def _rss_bytes(ru_maxrss: int) -> int:
-    """ru_maxrss is kibibytes on Linux, bytes on macOS."""
-    return int(ru_maxrss) * (1 if sys.platform == "darwin" else 1024)
-
-
 def _peak_rss() -> int:
-    return _rss_bytes(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    from .resources import peak_rss_bytes
+
+    return peak_rss_bytes()
 
 
 def _phase_rows(seconds: dict, wall: float, first: dict | None = None) -> list:

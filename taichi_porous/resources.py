@@ -184,6 +184,21 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     return out
 
 
+def peak_rss_bytes() -> int:
+    """This process's peak resident size (bytes): VmHWM on Linux, else ``ru_maxrss``. Linux carries
+    the parent's resident size at fork into ``ru_maxrss`` across exec, so a child started from a
+    large process (a test session) would report the parent's size; VmHWM is the new image's own."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        import resource
+        import sys
+
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return int(rss) * (1 if sys.platform == "darwin" else 1024)  # bytes on macOS, KiB elsewhere
+
+
 def physical_memory() -> int | None:
     """Bytes of physical memory (os.sysconf), None where unknown."""
     try:

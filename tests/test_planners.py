@@ -9,7 +9,6 @@ import pytest
 from taichi_porous import scenario, verify
 from taichi_porous.cli import _planner_options, run_plan
 from taichi_porous.io import plan as plan_io
-from taichi_porous.planning import centralized
 
 from conftest import SCENARIOS
 

@@ -402,7 +402,7 @@ def test_estimate_components_and_scaling():
 
 
 _MEASURE = textwrap.dedent("""
-    import json, resource
+    import json
     from taichi_porous import cli, resources, runtime, scenario
     from taichi_porous.bench.scenarios import random_city
     import taichi_porous.planning.sequential, taichi_porous.verify  # code is not the plan's memory
@@ -413,7 +413,7 @@ _MEASURE = textwrap.dedent("""
     with open("/proc/self/statm") as f:
         before = int(f.read().split()[1]) * 4096  # resident now: imports + runtime
     cli.run_plan(s, "sequential", options)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    peak = resources.peak_rss_bytes()  # VmHWM: ru_maxrss would carry the pytest parent's size
     print(json.dumps({"estimate": est, "growth": peak - before}))
 """)
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import resource
 import sys
 import time
+
+from ..resources import peak_rss_bytes
 
 
 def _one(agents: int, seed: int, update_interval, arch, queue) -> None:
@@ -25,7 +26,7 @@ def _one(agents: int, seed: int, update_interval, arch, queue) -> None:
     queue.put({"agents": agents, "seed": seed, "status": plan.status,
                "arrived": sum(a.arrived_at is not None for a in plan.agents),
                "verified": report.ok, "wall_seconds": wall, "phases": phases,
-               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+               "peak_rss_mb": peak_rss_bytes() / 2**20,
                "failures": [f["reason"] for f in plan.failures][:3]})
 
 
