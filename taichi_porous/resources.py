@@ -97,7 +97,7 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     TAICHI_POROUS_PRECISION, else f32). Pure arithmetic: nothing is allocated, Taichi is not
     initialised."""
     from .kernels.multigrid import layouts
-    from .planning.prediction import Slabs
+    from .planning.prediction import Slabs, slab_target
 
     if method not in METHODS:
         raise ValueError(f"method {method!r}: expected one of {', '.join(METHODS)}")
@@ -114,7 +114,8 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     n = grid.cells
     planar = grid.planar
     agents = scenario.agents
-    slabs = Slabs.cover(scenario.horizon, scenario.time_step, options.slab_count, options.update_interval)
+    slabs = Slabs.cover(scenario.horizon, scenario.time_step, slab_target(scenario, options.slab_count, method),
+                        options.update_interval)
     k = slabs.count
 
     # grid fields: Context.solid (bool) + rasteriser mask (u8) and its to_numpy/astype copies;

@@ -395,8 +395,10 @@ def test_estimate_components_and_scaling():
         assert 12 < e2[k] / e1[k] < 20  # 16x the cells
     more_slabs = resources.estimate(big, PlannerOptions(slab_count=128))
     assert 1.8 < more_slabs["occupancy"] / e2["occupancy"] < 2.2
-    seq = resources.estimate(big, opts, method="sequential")
+    seq = resources.estimate(big, PlannerOptions(slab_count=64), method="sequential")
     assert seq["occupancy"] < e2["occupancy"]  # no host copies of the count grid
+    # by default the trajectory-based planners take one slab per time step while the grid is small
+    assert resources.estimate(big, opts, method="sequential")["occupancy"] > 2 * seq["occupancy"]
     f64 = resources.estimate(big, opts, precision="f64")
     assert f64["solver"] > e2["solver"]
 

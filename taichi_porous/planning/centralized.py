@@ -4,9 +4,14 @@ Guarantee: sweeps over the agents; an agent whose trajectory conflicts with the 
 (dilated) trajectories re-plans against them, first on its static family, then on a family whose
 field is steered by the multiphase level-set density of the others' paths (paper eq. 10). When a
 sweep ends with every agent re-planned or conflict-free, every pair is separated: of two agents, the
-one that moved (or was checked) last did so against the other's current trajectory.
+one that moved (or was checked) last did so against the other's current trajectory. Sweeps that do
+not converge within the cap fall back to one priority pass (``planning.sequential``) with the agents
+that got stuck first, then the rest in priority order; its guarantee is the sequential one. The plan
+says so in ``metrics["fallback"]``.
 """
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
@@ -14,6 +19,8 @@ from ..kernels.levelset import LevelSetDensity
 from ..scenario import Scenario
 from .paths import Family
 from .result import PlanResult, assemble
+from .sequential import plan as priority_plan
+from .sequential import priority_order
 from .single import (AgentState, Context, PlannerOptions, choose, family, forbidden_for, mark_choice,
                      record_prediction, trajectory_windows)
 
@@ -44,7 +51,7 @@ def _density_risk(ctx: Context, levelset, others: list, gain: float) -> np.ndarr
 
 def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None,
          max_sweeps: int = 8) -> PlanResult:
-    ctx = Context.build(scenario, options)
+    ctx = Context.build(scenario, options, "centralized")
     say = progress or (lambda msg: None)
     agents = scenario.agents
     states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in agents}
@@ -69,6 +76,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     ctx.occupancy.clear_scratch()
     levelset = None
     history = []
+    stuck_ids = []  # in the order they first got stuck
     for sweep in range(max_sweeps):
         conflicts = 0
         stuck = None
@@ -95,6 +103,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 new, reason = choose(ctx, a, st, steered, forbidden_for(ctx, steered))
             if new is None:
                 stuck = {"agent": a.id, "time": 0.0, "reason": f"sweep {sweep + 1}: {reason}"}
+                if a.id not in stuck_ids:
+                    stuck_ids.append(a.id)
                 ctx.occupancy.clear_scratch()
                 continue
             ctx.occupancy.add_scratch(-1)
@@ -107,7 +117,17 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         if conflicts == 0:
             break
     if history[-1] != 0:
-        failures.append(stuck or {"agent": "*", "time": 0.0, "reason": f"conflicts remain after {max_sweeps} sweeps"})
+        order = stuck_ids + [a.id for a in priority_order(scenario) if a.id not in stuck_ids]
+        say(f"centralized: {max_sweeps} sweeps left conflicts; priority pass {','.join(order)}")
+        fallback = priority_plan(scenario, options, progress, order=order)
+        sweeps = stuck or {"agent": "*", "time": 0.0, "reason": f"conflicts remain after {max_sweeps} sweeps"}
+        plan = replace(fallback.plan, method="centralized",
+                       failures=tuple(fallback.plan.failures) + ((sweeps,) if fallback.plan.failures else ()),
+                       metrics={**fallback.plan.metrics, "conflicts_per_sweep": history,
+                                "fallback": f"priority pass, order {','.join(order)}"})
+        phases = {k: ctx.timer.seconds.get(k, 0.0) + fallback.phases.get(k, 0.0)
+                  for k in {*ctx.timer.seconds, *fallback.phases}}
+        return replace(fallback, plan=plan, phases=phases)
     for a in agents:
         if ctx.inspect:
             mark_choice(ctx, a, choices[a.id])

@@ -55,6 +55,23 @@ class Slabs:
         return times, slab
 
 
+FINE_SLAB_BYTES = 64 << 20  # count grid (int16) + scratch (uint8) allowed for time-step slabs
+
+
+def slab_target(scenario, slab_count: int | None, method: str = "decentralized") -> int:
+    """Target number of slabs: ``slab_count`` when given; else 64, or for the planners that know
+    the others' trajectories (centralized, sequential) one slab per time step while the count grid
+    and scratch stay under ``FINE_SLAB_BYTES``. A slab's union is conservative by v_max x its
+    duration, which known trajectories need not pay; prediction sets (decentralized) are wide
+    anyway and pay in vertices (the arc step shrinks with the slab)."""
+    if slab_count:
+        return int(slab_count)
+    if method not in ("centralized", "sequential"):
+        return 64
+    steps = int(np.ceil(scenario.horizon / scenario.time_step - 1e-9))
+    return int(max(64, min(steps, FINE_SLAB_BYTES // (3 * scenario.grid.cells))))
+
+
 def windows(family: Family, slabs: Slabs, t0: float, deadline: float, v_min: float, v_max: float,
             after_arrival: str = "hold", present_from: float | None = None) -> np.ndarray:
     """(C, K, 2) float32 arc windows [lo, hi] per candidate and slab; lo > hi marks an empty window

@@ -27,7 +27,7 @@ def priority_order(scenario: Scenario, order=None) -> list:
 
 
 def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None, order=None) -> PlanResult:
-    ctx = Context.build(scenario, options)
+    ctx = Context.build(scenario, options, "sequential")
     say = progress or (lambda msg: None)
     states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in scenario.agents}
     pieces = {a.id: [] for a in scenario.agents}

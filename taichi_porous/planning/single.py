@@ -17,7 +17,7 @@ from ..runtime import Timer
 from ..scenario import Agent, Scenario
 from .field import FieldOptions, solve_field
 from .paths import Family, build_family
-from .prediction import Slabs, mark_radius, windows
+from .prediction import Slabs, mark_radius, slab_target, windows
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,7 @@ class PlannerOptions:
     field: FieldOptions = FieldOptions()
     family_slack: float = 0.1  # family = candidates no longer than (1 + slack) x the shortest
     max_candidates: int = 24
-    slab_count: int = 64  # target number of time slabs over the horizon
+    slab_count: int | None = None  # target number of time slabs over the horizon (None: prediction.slab_target)
     update_interval: float | None = None  # s; None: one prediction-set computation at t = 0
     rounds: int = 3  # family rounds: from round 2 on, each field is steered by the others' current sets
     risk_gain: float = 3.0
@@ -94,9 +94,10 @@ class Context:
     components: np.ndarray | None = None  # int labels of the free cells' connected components (lazy)
 
     @staticmethod
-    def build(scenario: Scenario, options: PlannerOptions) -> "Context":
+    def build(scenario: Scenario, options: PlannerOptions, method: str = "decentralized") -> "Context":
         grid = scenario.grid
-        slabs = Slabs.cover(scenario.horizon, scenario.time_step, options.slab_count, options.update_interval)
+        slabs = Slabs.cover(scenario.horizon, scenario.time_step, slab_target(scenario, options.slab_count, method),
+                            options.update_interval)
         # vertex spacing: half a cell, and fine enough that the speed lattice of one slab resolves
         # [v_min, v_max] (at least 4 admissible vertex counts per slab)
         arc_step = 0.5 * min(grid.spacing[: grid.ndim])
