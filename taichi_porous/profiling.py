@@ -30,6 +30,8 @@ import re
 import time
 import traceback
 
+from .resources import peak_rss_bytes
+
 TOP_KERNELS = 15
 PROFILE_ENV = "TAICHI_POROUS_PROFILE"
 
@@ -38,12 +40,6 @@ _RECORD = re.compile(r"^(?P<kernel>.+?)_c\d+_(?P<instance>\d+)(?:_kernel_(?P<tas
 
 
 # ------------------------------------------------------------------------------------ helpers
-def _peak_rss() -> int:
-    from .resources import peak_rss_bytes
-
-    return peak_rss_bytes()
-
-
 def _phase_rows(seconds: dict, wall: float, first: dict | None = None) -> list:
     """[{name, seconds, share[, compile_seconds]}], largest first, plus "other" = wall time outside
     every phase; shares are of the listed total, so they sum to 1."""
@@ -179,7 +175,7 @@ def _profile_worker(scenario, method, options, arch, precision) -> dict:
         "phases": _phase_rows(plan.metrics.get("phases", {}), wall, cold_phases),
         "kernel_seconds": kernel_total, "kernel_share_of_wall": kernel_total / wall if wall > 0 else 0.0,
         "kernel_count": kernel_count, "kernels": kernels,
-        "peak_rss_bytes": _peak_rss(),
+        "peak_rss_bytes": peak_rss_bytes(),
     }
 
 
@@ -243,7 +239,7 @@ def _onboard_worker(scenario, agent_id, options, precision) -> dict:
     from . import runtime
 
     info = runtime.init("cpu", precision, threads=1)
-    baseline = _peak_rss()
+    baseline = peak_rss_bytes()
     cold = _onboard_once(scenario, agent_id, options)
     warm = _onboard_once(scenario, agent_id, options)
     cold_phases = dict(cold["phases"])
@@ -255,7 +251,7 @@ def _onboard_worker(scenario, agent_id, options, precision) -> dict:
         "first_run_seconds": cold["wall_seconds"],
         "compile_seconds": max(0.0, cold["wall_seconds"] - warm["wall_seconds"]),
         "phases": _phase_rows(warm["phases"], warm["wall_seconds"], cold_phases),
-        "peak_rss_bytes": _peak_rss(), "baseline_rss_bytes": baseline,
+        "peak_rss_bytes": peak_rss_bytes(), "baseline_rss_bytes": baseline,
     })
     return out
 

@@ -25,7 +25,7 @@ from ..scenario import Scenario
 from .result import PlanResult, assemble
 from .sequential import priority_order
 from .single import (AgentState, Context, PlannerOptions, choose, family, forbidden_for, goals_known_to_others,
-                     mark, meets_others, record_prediction)
+                     mark, record_prediction)
 
 
 _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
@@ -129,10 +129,6 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round {r + 1}: field {a.id}")
                 with ctx.timer.phase("aggregation"):
                     mark(ctx, a, states[a.id], shared[a.id])
-                    if False and not meets_others(ctx, a, states[a.id], shared[a.id], ctx.slabs.index(t_u),
-                                                           risk_end_slab):
-                        ctx.occupancy.clear_scratch()  # nothing to steer around: keep the family (no solve)
-                        continue
                     ctx.occupancy.add_scratch(-1)
                     ctx.occupancy.clear_scratch()
                     risk = _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)

@@ -178,20 +178,6 @@ def family_windows(ctx: Context, agent: Agent, state: AgentState, fam: Family) -
                    ctx.scenario.after_arrival, present_from=state.time if state.airborne else None)
 
 
-def meets_others(ctx: Context, agent: Agent, state: AgentState, fam: Family, first_slab: int, last_slab: int) -> bool:
-    """Whether a candidate of ``fam``, inside its own arc windows (one vertex spacing wider), may stand
-    in a cell of the others' prediction sets during slabs [first_slab, last_slab). The scratch holds
-    ``fam``'s own marks and the count grid includes them."""
-    if fam.size == 0 or last_slab <= first_slab:
-        return False
-    marked = forbidden_for(ctx, fam)[:, first_slab:last_slab]  # (C, K', P)
-    win = family_windows(ctx, agent, state, fam)[:, first_slab:last_slab]  # (C, K', 2)
-    step = fam.arc_step[:, None, None]
-    arc = step * np.arange(fam.vertices.shape[1])[None, None, :]
-    inside = (arc >= win[..., :1] - step) & (arc <= win[..., 1:] + step)
-    return bool((marked & inside).any())
-
-
 def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden: np.ndarray):
     """Best candidate (shortest, then earliest arrival) of ``fam`` under ``forbidden`` (C, K, P).
 
