@@ -12,7 +12,7 @@ solver         Poisson solver: 5 float64 Krylov vectors on the padded grid, u, k
                buffers (face fluxes, cell velocity)
 occupancy      count grid (int16) + scratch (uint8) over slabs x cells; the decentralized risk
                (``Occupancy.occupied_fraction``, one float32 per cell); inspection copies
-streamlines    per cached tracer: padded 4-vector velocity, solid, seeds x max_points x 3 points
+streamlines    per cached tracer: padded 3-vector velocity, solid; per call the points written
 families       candidate families (candidates x vertices x 3 float64) kept per agent, their
                build transients, forbidden (candidates x slabs x vertices) and the speed search
 verification   the plan as JSON and Python lists, and the verifier's arrays (per agent and sample)
@@ -154,11 +154,10 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     max_points = np.unique(np.ceil(lengths[lengths > 0] / trace_step).astype(np.int64) + 8)
     tracers = max_points[::-1][:TRACER_CACHE]
     padded_cells = (nx + 2) * (ny + 2) * (1 if planar else nz + 2)
-    capacity = max(options.field.seeds, 64)  # StreamlineTracer._reserve: at least 64 seeds
-    per_tracer = 4 * r * padded_cells + n
-    points = int(sum(capacity * int(p) * 3 * r for p in tracers))
+    per_tracer = 3 * r * padded_cells + n
     widest = int(tracers[0]) if len(tracers) else 0
-    streamlines = len(tracers) * per_tracer + points  # + the host copy of the traced points, below
+    # on a CPU the tracer writes into the array it returns: only the rows written count, below
+    streamlines = len(tracers) * per_tracer
 
     # families: (candidates x vertices x 3) float64 per agent and goal, kept for every agent by the
     # decentralized and centralized planners; build transients over the streamlines; forbidden

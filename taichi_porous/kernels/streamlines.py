@@ -12,10 +12,11 @@ velocity falls linearly to exactly zero on the wall (no flux), the tangential on
 plain clamp a wall cell's half-flux would carry streamlines through the wall.
 
 Tracing. ``dx/ds = v / |v|`` by classic RK4 at a fixed arc step, from every seed until it stops
-(status constants below). On a GPU one Taichi thread traces one seed; on a CPU a thread advances
-four seeds in lockstep, because one RK4 step is a chain of four dependent samples whose latency a
-single seed cannot hide. Kernels take ndarrays and the grid as arguments, so they compile once per
-process (2D and 3D), not once per grid; buffers are allocated once per tracer and reused.
+(status constants below). On a GPU one Taichi thread traces one seed; on a CPU a task takes a chunk
+of seeds and its thread advances two of them in lockstep, because one RK4 step is a chain of four
+dependent samples whose latency a single seed cannot hide (two and four lanes measured alike; one
+was slower). Kernels take ndarrays and the grid as arguments, so they compile once per process (2D
+and 3D), not once per grid; per-grid buffers are allocated once per tracer and reused.
 """
 
 import functools
@@ -38,8 +39,9 @@ STATUS_NAMES = {REACHED: "reached", HIT_SOLID: "hit_solid", LEFT_DOMAIN: "left_d
                 STALLED: "stalled", TOO_LONG: "too_long"}
 
 STALL_RELATIVE = 1e-7  # |v| below this fraction of max |v| counts as stagnation
-_LANES_CPU = 4  # seeds a CPU thread integrates at once, see _trace_kernel
+_LANES_CPU = 2  # seeds a CPU thread integrates at once, see _trace_kernel
 _CHUNK_CPU = 64  # seeds a CPU thread takes per task: few idle lanes, still balanced
+_TASK_ITEMS_CPU = 512  # Taichi's smallest CPU task, in loop items (see _trace_kernel)
 _NO_PROGRESS = 1e-3  # an RK4 step shorter than this fraction of the arc step counts as stagnation
 
 _V3 = ti.types.vector(3, float)
@@ -135,7 +137,7 @@ def face_fluxes(grid: Grid, kappa: np.ndarray, u: np.ndarray):
 
 
 # ----------------------------------------------------------------------------------------- sampling
-# The tracer keeps the velocity as a flat array of 4-vectors (C order, fourth lane zero) over the
+# The tracer keeps the velocity as a flat array of 3-vectors (C order) over the
 # grid padded by one ghost cell per side (not in z when planar). A ghost mirrors its wall cell with
 # the wall-normal component negated, so linear interpolation makes the normal velocity vanish exactly
 # on the wall (the wall flux is zero) and holds the tangential one constant (clamping). One base
@@ -157,12 +159,12 @@ def _pack_kernel(src: _ND4, planar: ti.template(), dst: ti.types.ndarray(ndim=1)
     for i, j, k in ti.ndrange(pad[0], pad[1], pad[2]):
         p = ti.Vector([i, j, k])
         c = ti.Vector([0, 0, 0])
-        sign = ti.Vector([1.0, 1.0, 1.0, 1.0])
+        sign = ti.Vector([1.0, 1.0, 1.0])
         for a in ti.static(range(2 if planar else 3)):
             c[a] = ti.min(ti.max(p[a] - 1, 0), n[a] - 1)
             if p[a] == 0 or p[a] == n[a] + 1:
                 sign[a] = -1.0
-        v = ti.Vector([src[c[0], c[1], c[2], 0], src[c[0], c[1], c[2], 1], src[c[0], c[1], c[2], 2], 0.0])
+        v = ti.Vector([src[c[0], c[1], c[2], 0], src[c[0], c[1], c[2], 1], src[c[0], c[1], c[2], 2]])
         if ti.static(planar):
             v[2] = 0.0
         dst[(i * pad[1] + j) * pad[2] + k] = v * sign
@@ -211,11 +213,11 @@ def _sample_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, lo: _V3, inv_h: _V3,
 @ti.func
 def _direction(vel: ti.template(), x, lo, inv_h, pad, planar: ti.template()):
     v = _sample(vel, x, lo, inv_h, pad, planar)
-    speed = v.norm()
+    speed2 = v.norm_sqr()
     d = ti.Vector([0.0, 0.0, 0.0])
-    if speed > 0:
-        d = v / speed
-    return d, speed
+    if speed2 > 0:
+        d = v * ti.rsqrt(speed2)
+    return d, ti.sqrt(speed2)
 
 
 @ti.func
@@ -256,7 +258,7 @@ def _row(mat, q: ti.template()):
 def _trace_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, solid: ti.types.ndarray(ndim=1), n: _I3, lo: _V3,
                   h: _V3, seeds: ti.types.ndarray(ndim=2), m: ti.i32, chunk: ti.i32, goal: _V3,
                   goal_r2: float, step: float, max_length: float, v_floor: float, planar: ti.template(),
-                  lanes: ti.template(), points: ti.types.ndarray(ndim=3), count: ti.types.ndarray(ndim=1),
+                  lanes: ti.template(), stride: ti.template(), points: ti.types.ndarray(ndim=3), count: ti.types.ndarray(ndim=1),
                   length: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
                   steps: ti.types.ndarray(ndim=1)):
     """Each thread takes ``chunk`` consecutive seeds and integrates ``lanes`` of them in lockstep,
@@ -266,7 +268,14 @@ def _trace_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, solid: ti.types.ndarr
     hi = lo + h * n
     inv_h = 1.0 / h
     cap = points.shape[1]
-    for c in range((m + chunk - 1) // chunk):
+    # Taichi's CPU code generator gives every parallel task at least 512 consecutive loop items
+    # (adaptive block_dim; ti.loop_config cannot lower it without flipping a process-wide flag), so a
+    # loop over 64 chunks ran on one thread. Each chunk therefore owns ``stride`` items, one of
+    # which works: one chunk per task.
+    for t in range(((m + chunk - 1) // chunk) * stride):
+        if t % stride != 0:
+            continue
+        c = t // stride
         end = ti.min(m, (c + 1) * chunk)
         cursor = c * chunk
         x = ti.Matrix.zero(float, lanes, 3)
@@ -370,6 +379,15 @@ def _gather_kernel(points: ti.types.ndarray(ndim=3), count: ti.types.ndarray(ndi
             out[s, j, a] = points[s, j, a] if used else ti.math.nan
 
 
+@ti.kernel
+def _pad_kernel(points: ti.types.ndarray(ndim=3), count: ti.types.ndarray(ndim=1), width: ti.i32):
+    """NaN in rows count[s] .. width - 1 of every seed s, in place."""
+    for s, j in ti.ndrange(points.shape[0], width):
+        if j >= count[s]:
+            for a in ti.static(range(3)):
+                points[s, j, a] = ti.math.nan
+
+
 @dataclass(frozen=True)
 class Streamlines:
     """M traced streamlines. points (M, S, 3) float32 world positions (m), rows >= count[m] are NaN
@@ -404,7 +422,7 @@ class StreamlineTracer:
         self.max_points = int(max_points)
         real = runtime.real_dtype()
         pad = _padded(grid.shape, grid.planar)
-        self._vel = ti.Vector.ndarray(4, real, int(np.prod(pad)))  # flat and padded, see _pack_kernel
+        self._vel = ti.Vector.ndarray(3, real, int(np.prod(pad)))  # flat and padded, see _pack_kernel
         self._pad = ti.Vector(pad, ti.i32)
         self._solid = ti.ndarray(ti.u8, grid.cells)
         self._n = ti.Vector(grid.shape, ti.i32)
@@ -412,7 +430,10 @@ class StreamlineTracer:
         self._h = ti.Vector(grid.spacing)
         self._capacity = 0
         cpu = runtime.ensure().arch in ("x64", "arm64")
-        self._lanes, self._chunk = (_LANES_CPU, _CHUNK_CPU) if cpu else (1, 1)
+        self._lanes, self._chunk, self._stride = (_LANES_CPU, _CHUNK_CPU, _TASK_ITEMS_CPU) if cpu else (1, 1, 1)
+        # On a CPU the kernel writes straight into the array it returns (a fresh np.empty: only the
+        # pages written become resident), saving a gather pass; a GPU keeps a device buffer.
+        self._host_output = cpu
 
     def _reserve(self, m: int) -> None:
         """Grow the point buffer (the only per-seed buffer kept on the device) to m seeds."""
@@ -446,7 +467,7 @@ class StreamlineTracer:
         when planar) and values (len(ax0), len(ax1)[, len(ax2)], 3) the velocity at those nodes."""
         self._load_velocity(velocity)
         pad = _padded(self.grid.shape, self.grid.planar)
-        values = self._vel.to_numpy().reshape(*pad, 4)[..., :3]
+        values = self._vel.to_numpy().reshape(*pad, 3)
         axes = tuple(self.grid.origin[a] + (np.arange(pad[a]) - 0.5) * self.grid.spacing[a]
                      for a in range(self.grid.ndim))
         return axes, (values[:, :, 0] if self.grid.planar else values)
@@ -478,7 +499,11 @@ class StreamlineTracer:
         v_floor = stall_relative * self._load_velocity(velocity)
         self._solid.from_numpy(np.ascontiguousarray(solid, dtype=np.uint8).reshape(-1))
         m = len(seeds)
-        self._reserve(max(m, 1))
+        if self._host_output:
+            buffer = np.empty((max(m, 1), self.max_points, 3), np.float32)
+        else:
+            self._reserve(max(m, 1))
+            buffer = self._points
         count = np.zeros(m, np.int32)
         length = np.zeros(m, np.float32)
         status = np.zeros(m, np.int8)
@@ -487,10 +512,16 @@ class StreamlineTracer:
             _trace_kernel(self._vel, self._pad, self._solid, self._n, self._lo, self._h,
                           np.ascontiguousarray(seeds), m, self._chunk, ti.Vector(goal),
                           float(goal_radius) ** 2, float(step), float(max_length), v_floor, grid.planar,
-                          self._lanes, self._points, count, length, status, steps)
-        points = np.empty((m, int(count.max(initial=0)), 3), np.float32)
-        if points.size:
-            _gather_kernel(self._points, count, points)
+                          self._lanes, self._stride, buffer, count, length, status, steps)
+        width = int(count.max(initial=0))
+        if self._host_output:
+            points = buffer[:m, :width]  # a view: rows past ``width`` were never written
+            if points.size:
+                _pad_kernel(buffer, count, width)
+        else:
+            points = np.empty((m, width, 3), np.float32)
+            if points.size:
+                _gather_kernel(buffer, count, points)
         return Streamlines(points, count, length, status, steps)
 
 
