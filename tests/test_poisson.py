@@ -131,6 +131,26 @@ def test_odd_sizes_and_warm_start():
     assert poisson.solver_for(grid) is solver
 
 
+@pytest.mark.parametrize("planar", [False, True])
+def test_fused_small_levels_match_launches_per_level(planar):
+    """The one-launch cycle of the small levels (W visits included) does what the launches per
+    level do: the same iterations and the same solution up to float32 rounding."""
+    grid, kappa, dirichlet = ref.obstacle_problem(96 if planar else 40, planar=planar)
+    solver = poisson.solver_for(grid)
+    mg = poisson._workspace(grid.ndim, solver.cells).mg
+    assert mg.fuse_max_cells > 0 and sum(lay.cells < mg.fuse_max_cells for lay in solver.levels) >= 3
+    results = []
+    for fuse in (mg.fuse_max_cells, 0):
+        mg.fuse_max_cells = fuse
+        try:
+            results.append(solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-8))
+        finally:
+            mg.fuse_max_cells = multigrid.FUSE_MAX_CELLS_CPU
+    fused, per_level = results
+    assert fused.iterations == per_level.iterations
+    assert np.abs(fused.u - per_level.u).max() <= 1e-6
+
+
 def test_one_thread_per_cell_loops(monkeypatch):
     """The loop structure GPUs get (one thread per cell), compiled and checked on the CPU."""
     monkeypatch.setattr(multigrid, "ROW_LOOPS", False)

@@ -32,7 +32,9 @@ per axis) gets symmetric lexicographic Gauss-Seidel sweeps from zero. So the cyc
 operator and can precondition CG.
 
 Loops. On CPUs a thread walks a row of the last grid axis (contiguous in memory, no index
-division per cell); on GPUs one thread per cell.
+division per cell); on GPUs one thread per cell. On CPUs the levels under ``fuse_max_cells`` run
+their whole part of a cycle in one single-threaded launch: a W-cycle visits them often, and each
+launch costs more host time than their cells take (a 128 x 128 x 32 cycle: 238 launches -> 34).
 """
 from dataclasses import dataclass
 
@@ -44,6 +46,7 @@ from ..grid import Grid
 
 GEOM = ti.types.vector(7, ti.i32)  # (offset, nx, ny, nz, stride_x, stride_y, stride_z)
 COARSEST_MAX_CELLS_PER_AXIS = 4
+FUSE_MAX_CELLS_CPU = 16384  # see Hierarchy.__init__
 # child offsets within a coarse cell, per dimension
 _OFFSETS = {2: tuple((i, j, 0) for i in (0, 1) for j in (0, 1)),
             3: tuple((i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1))}
@@ -192,6 +195,14 @@ class Hierarchy:
         # level geometries live in a field: a vector kernel argument costs ~50 us per launch
         self.geoms = GEOM.field()
         builder.dense(ti.i, self.MAX_LEVELS).place(self.geoms)
+        self.n_levels = ti.field(ti.i32)
+        builder.place(self.n_levels)
+        self.visits = ti.field(ti.i32)  # _small_cycle's recursion state
+        builder.dense(ti.i, self.MAX_LEVELS).place(self.visits)
+        # CPU: levels under fuse_max_cells cells run as one single-threaded launch (see cycle): each
+        # launch costs ~0.1 ms of host time, what one thread needs for ~2e4 cells. On a GPU one
+        # thread would walk them far slower than a launch per level costs.
+        self.fuse_max_cells = FUSE_MAX_CELLS_CPU if runtime.ensure().arch in ("x64", "arm64") else 0
 
     def fields(self) -> list:
         return [f for f in (self.e, self.r, self.c0, self.c1, self.c2, self.sink, self.mask) if f is not None]
@@ -208,6 +219,7 @@ class Hierarchy:
         for l, lay in enumerate(levels):
             table[l] = (lay.offset, *lay.shape, *lay.strides)
         self.geoms.from_numpy(table)
+        self.n_levels[None] = len(levels)
         for f in self.fields():
             f.fill(0)
         self.levels = list(levels)
@@ -359,21 +371,77 @@ class Hierarchy:
         gf, gc = self.geoms[fine], self.geoms[fine + 1]
         for_cells(gf, -1, self.dim, self._prolong_cell, None, None, gc)
 
+    @ti.func
+    def _coarse_body(self, level, sweeps):
+        """Symmetric Gauss-Seidel (forward then backward) from 0 on level ``level``, one thread."""
+        g = self.geoms[level]
+        for i, j, k in ti.ndrange(g[1], g[2], g[3]):
+            self.e[flat_index(g, i, j, k)] = 0
+        for _sweep in range(sweeps):
+            for t in range(2 * g[1] * g[2] * g[3]):
+                n = t if t < g[1] * g[2] * g[3] else 2 * g[1] * g[2] * g[3] - 1 - t
+                c = flat_index(g, n // (g[2] * g[3]), (n // g[3]) % g[2], n % g[3])
+                s, d = self.apply(self.e, c, g)
+                if d > 0:
+                    self.e[c] = self.e[c] + (self.r[c] + s) / d
+
     @ti.kernel
     def _coarse_solve(self, level: ti.i32, sweeps: ti.i32):
-        # at most 4^3 cells: one thread, symmetric Gauss-Seidel (forward then backward) from 0
+        # at most 4^3 cells: one thread
         ti.loop_config(serialize=True)
         for _ in range(1):
-            g = self.geoms[level]
-            for i, j, k in ti.ndrange(g[1], g[2], g[3]):
-                self.e[flat_index(g, i, j, k)] = 0
-            for _sweep in range(sweeps):
-                for t in range(2 * g[1] * g[2] * g[3]):
-                    n = t if t < g[1] * g[2] * g[3] else 2 * g[1] * g[2] * g[3] - 1 - t
-                    c = flat_index(g, n // (g[2] * g[3]), (n // g[3]) % g[2], n % g[3])
-                    s, d = self.apply(self.e, c, g)
-                    if d > 0:
-                        self.e[c] = self.e[c] + (self.r[c] + s) / d
+            self._coarse_body(level, sweeps)
+
+    @ti.func
+    def _pre_smooth(self, g, nu, w, from_zero):
+        for s in range(nu):
+            if s == 0 and from_zero:
+                for_cells(g, -1, self.dim, self._relax_from_zero, 0, None, w)
+            else:
+                for_cells(g, 0, self.dim, self._relax, None, None, w)
+            for_cells(g, 1, self.dim, self._relax, None, None, w)
+
+    @ti.kernel
+    def _small_cycle(self, top: ti.i32, from_zero: ti.i32, nu: ti.i32, gamma: ti.i32, w_min_cells: ti.i32,
+                     sweeps: ti.i32, omega: ti.f64, red_only: ti.template()):
+        """``cycle(top, from_zero)`` in one launch on one thread: the same operations in the same
+        order as ``cycle``'s launches, its recursion unrolled with a visit counter per level."""
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            w = ti.cast(omega, self.real)
+            bottom = self.n_levels[None] - 1
+            l = top
+            entering = True  # False: back at l from one visit of l + 1
+            fz = from_zero != 0
+            while True:
+                if l == bottom:
+                    self._coarse_body(bottom, sweeps)
+                    l -= 1
+                    entering = False
+                elif entering:
+                    g = self.geoms[l]
+                    self._pre_smooth(g, nu, w, fz)
+                    for_cells(self.geoms[l + 1], -1, self.dim, self._restrict_cell, red_only, None, g)
+                    self.visits[l] = 0
+                    l += 1
+                    fz = True
+                else:
+                    self.visits[l] += 1
+                    again = l + 2 <= bottom and self.geoms[l + 1][1] * self.geoms[l + 1][2] * \
+                        self.geoms[l + 1][3] >= w_min_cells
+                    if again and self.visits[l] < gamma:
+                        l += 1  # the next visit improves the e already there
+                        entering = True
+                        fz = False
+                    else:
+                        g = self.geoms[l]
+                        for_cells(g, -1, self.dim, self._prolong_cell, None, None, self.geoms[l + 1])
+                        for s in range(nu):
+                            for_cells(g, 1, self.dim, self._relax, None, None, w)
+                            for_cells(g, 0, self.dim, self._relax, None, None, w)
+                        if l == top:
+                            break
+                        l -= 1
 
     # -- host ---------------------------------------------------------------------------------
 
@@ -388,6 +456,11 @@ class Hierarchy:
         lv = self.levels
         if level == len(lv) - 1:
             self._coarse_solve(len(lv) - 1, self.coarse_sweeps)
+            return
+        if lv[level].cells < self.fuse_max_cells:
+            # this level and all below in one launch: their work is less than the launches' cost
+            self._small_cycle(level, int(from_zero), self.nu, self.gamma, self.w_min_cells, self.coarse_sweeps,
+                              self.omega, self.nu > 0 and self.omega == 1.0)
             return
         for s in range(self.nu):
             self.sweep(level, "rb", first=(from_zero and s == 0))
