@@ -122,12 +122,23 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
                f"arch {info.arch}; total {time.perf_counter() - t0:.2f} s -> {out}")
 
 
-def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority"):
+def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
-    return PlannerOptions(field=FieldOptions(seeds=seeds), update_interval=update_interval, family_slack=slack,
-                          inspect=inspect, yield_to=yield_to)
+    return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate), update_interval=update_interval,
+                          family_slack=slack, inspect=inspect, yield_to=yield_to)
+
+
+def _basis_for(path, s):
+    """The surrogate basis at ``path``, checked against scenario ``s``'s grid (exit 2 if not)."""
+    from . import surrogate
+
+    basis = surrogate.load(path)
+    if not basis.fits(s.grid):
+        raise InputError(path, "shape", list(basis.shape),
+                         f"a basis on the scenario's grid {list(s.grid.shape)} (same spacing and origin)")
+    return basis
 
 
 def run_plan(s, method, options, progress=None, priority_order=None):
@@ -209,11 +220,13 @@ def _summary(plan, report) -> str:
 @click.option("--data-dir", type=click.Path(file_okay=False, exists=True), default=None,
               help="Folder that mesh and map paths resolve in (default: the scenario's).")
 @click.option("--max-memory", default=None, help="Memory budget, e.g. 8G (default: half of physical memory).")
+@click.option("--surrogate", "basis_path", type=click.Path(dir_okay=False), default=None,
+              help="POD basis (`surrogate build`): every Darcy solve starts from its reduced solution.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
 def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, yield_to,
-         rrd_path, png_path, data_dir, max_memory, quiet, arch, precision):
+         rrd_path, png_path, data_dir, max_memory, basis_path, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
     from . import resources
 
@@ -224,10 +237,11 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     from .io import export
     from .io import plan as plan_io
 
+    basis = _basis_for(basis_path, s) if basis_path else None
     progress = None if quiet else _progress()
     order = priority_order.split(",") if priority_order else None
     options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
-                               yield_to=yield_to)
+                               yield_to=yield_to, surrogate=basis)
     p, report, inspection = run_plan(s, method, options, progress, order)
     if progress:
         progress.done()
@@ -375,6 +389,87 @@ def bench_plan(agents, seed, update_interval, as_json, arch):
                    f"{row['peak_rss_mb']:>8.0f}  {ph}")
     if "growth_exponent" in r:
         click.echo(f"growth exponent of wall time in N: {r['growth_exponent']:.2f}")
+
+
+@main.group(name="surrogate")
+def surrogate_group():
+    """Reduced-order (POD) warm start of the Darcy solves (paper section 5.3)."""
+
+
+@surrogate_group.command(name="build")
+@click.argument("scenario_paths", metavar="SCENARIOS...", nargs=-1, required=True)
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="Basis (.npz).")
+@click.option("--modes", type=click.IntRange(1, 512), default=32, show_default=True, help="At most this many modes.")
+@ARCH
+def surrogate_build(scenario_paths, out, modes, arch):
+    """POD basis from every agent's field (from the map alone) of scenarios on one grid."""
+    import numpy as np
+
+    from . import surrogate
+    from .io.atomic import write_bytes
+
+    scenarios = [_load(p) for p in scenario_paths]
+    first = scenarios[0].grid
+    for p, s in zip(scenario_paths, scenarios):
+        if s.grid.shape != first.shape or not np.allclose(s.grid.spacing, first.spacing) \
+                or not np.allclose(s.grid.origin, first.origin):
+            raise InputError(p, "domain", list(s.grid.shape), f"the grid of {scenario_paths[0]} ({list(first.shape)})")
+    _init(arch)
+    t0 = time.perf_counter()
+    snaps, labels = [], []
+    for s in scenarios:
+        grid, u, lab = surrogate.snapshots(s)
+        snaps.append(u)
+        labels += lab
+    u = np.concatenate(snaps)
+    if len(u) < 2:
+        raise InputError(scenario_paths[0], "agents", len(u), "at least 2 agents over all scenarios")
+    basis = surrogate.build(u, grid, labels, max_modes=modes)
+    write_bytes(out, basis.to_bytes())
+    click.echo(f"{len(u)} snapshots -> {len(basis.modes)} modes carrying {basis.energy:.6f} of the variance; "
+               f"{time.perf_counter() - t0:.1f} s -> {out}")
+
+
+@surrogate_group.command(name="check")
+@click.argument("basis_path", metavar="BASIS")
+@click.argument("scenario_paths", metavar="SCENARIOS...", nargs=-1, required=True)
+@click.option("--json", "as_json", is_flag=True)
+@ARCH
+def surrogate_check(basis_path, scenario_paths, as_json, arch):
+    """MGPCG from zero vs from the reduced solution on scenarios (ideally not in the basis)."""
+    import numpy as np
+
+    from . import surrogate
+
+    scenarios = [(p, _load(p)) for p in scenario_paths]
+    basis = surrogate.load(basis_path)
+    for p, s in scenarios:
+        _basis_for(basis_path, s)
+    _init(arch)
+    rows = []
+    for p, s in scenarios:
+        for row in surrogate.check(basis, s):
+            row["scenario"] = p
+            row["in_basis"] = f"{s.name}:{row['agent']}" in basis.sources
+            rows.append(row)
+    cold = np.array([r["cold_iterations"] for r in rows], float)
+    warm = np.array([r["warm_iterations"] for r in rows], float)
+    summary = {"modes": len(basis.modes), "problems": len(rows),
+               "iterations_saved_fraction": float(1.0 - warm.sum() / max(cold.sum(), 1.0)),
+               "median_cold_seconds": float(np.median([r["cold_seconds"] for r in rows])),
+               "median_warm_seconds": float(np.median([r["warm_seconds"] for r in rows])),
+               "median_guess_error": float(np.median([r["guess_error"] for r in rows])),
+               "rows": rows}
+    if as_json:
+        click.echo(json.dumps(summary))
+        return
+    for r in rows:
+        click.echo(f"{r['scenario']}:{r['agent']}: iterations {r['cold_iterations']} -> {r['warm_iterations']}, "
+                   f"{r['cold_seconds']:.3f} s -> {r['warm_seconds']:.3f} s (guess {r['guess_seconds']:.3f} s), "
+                   f"guess error {r['guess_error']:.2e}{' (in the basis)' if r['in_basis'] else ''}")
+    click.echo(f"{summary['problems']} solves, {summary['modes']} modes: {100 * summary['iterations_saved_fraction']:.0f} % "
+               f"of the iterations saved; median {summary['median_cold_seconds']:.3f} s -> "
+               f"{summary['median_warm_seconds']:.3f} s; median guess error {summary['median_guess_error']:.2e}")
 
 
 @main.command(name="profile")

@@ -5,12 +5,17 @@ import numpy as np
 
 
 def random_city(agents: int, seed: int = 0, cells=(128, 128, 32), size=(1000.0, 1000.0, 120.0),
-                towers: int = 24, v=(8.0, 15.0), omega: float = 0.6, separation: float = 10.0) -> dict:
+                towers: int = 24, v=(8.0, 15.0), omega: float = 0.6, separation: float = 10.0,
+                map_seed: int | None = None, pads: int = 0) -> dict:
     """A 3D city: ``towers`` box buildings and ``agents`` UAVs between random free points at 20-100 m.
 
-    Deadlines leave 60-100 % slack over the straight flight at v_max. Deterministic in ``seed``.
+    Deadlines leave 60-100 % slack over the straight flight at v_max. Deterministic in ``seed``;
+    with ``map_seed`` the towers come from that seed alone (one city, many fleets), and with
+    ``pads`` > 0 so do that many vertiports, between which the agents fly.
     """
-    rng = np.random.default_rng(seed)
+    if pads and (map_seed is None or pads < agents):
+        raise ValueError(f"pads {pads}: expected a map_seed and at least as many pads as agents ({agents})")
+    rng = np.random.default_rng(seed if map_seed is None else map_seed)
     sx, sy, sz = size
     boxes = []
     for _ in range(towers):
@@ -25,11 +30,18 @@ def random_city(agents: int, seed: int = 0, cells=(128, 128, 32), size=(1000.0, 
                 return False
         return True
 
-    def draw():
+    def free_point(gen):
         while True:
-            p = rng.uniform([0.03 * sx, 0.03 * sy, 0.2 * sz], [0.97 * sx, 0.97 * sy, 0.8 * sz])
+            p = gen.uniform([0.03 * sx, 0.03 * sy, 0.2 * sz], [0.97 * sx, 0.97 * sy, 0.8 * sz])
             if free(p):
                 return [float(x) for x in p]
+
+    pad_points = [free_point(rng) for _ in range(pads)]  # drawn with the map
+    if map_seed is not None:
+        rng = np.random.default_rng(seed)
+
+    def draw():
+        return pad_points[int(rng.integers(pads))] if pads else free_point(rng)
 
     starts, out = [], []
     while len(out) < agents:

@@ -125,6 +125,20 @@ class _Workspace:
         for i, j, k in ti.ndrange(g[1], g[2], g[3]):
             out[i, j, k] = self.x[flat_index(g, i, j, k)]
 
+    @ti.kernel
+    def _get(self, src: ti.template(), out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+        g = self.mg.geoms[0]
+        for i, j, k in ti.ndrange(g[1], g[2], g[3]):
+            out[i, j, k] = src[flat_index(g, i, j, k)]
+
+    @ti.kernel
+    def _set_direction(self, v: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+        """p <- v on free cells, 0 on Dirichlet cells."""
+        g = self.mg.geoms[0]
+        for i, j, k in ti.ndrange(g[1], g[2], g[3]):
+            c = flat_index(g, i, j, k)
+            self.p[c] = v[i, j, k] if self.mg.mask[c] == 0 else 0.0
+
     # -- cell bodies (see multigrid.for_cells) ------------------------------------------------
 
     @ti.func
@@ -418,6 +432,32 @@ class PoissonSolver:
         u = np.empty(shape, np.float64)
         ws.extract(u)
         return SolveResult(u, method, len(history) - 1, relres, tuple(history), time.perf_counter() - t0)
+
+    def products(self, kappa: np.ndarray, dirichlet: np.ndarray, x: np.ndarray, vectors: np.ndarray):
+        """The operator of ``solve(kappa, dirichlet)`` applied without solving, for reduced models:
+        returns (r, av) with r (nx, ny, nz) = b - A x on the free cells (0 on Dirichlet cells; x's
+        Dirichlet cells are ignored, the problem's values are used) and av (k, nx, ny, nz) = A_ff v
+        for each of vectors (k, nx, ny, nz) (their Dirichlet cells taken as 0)."""
+        runtime.ensure()
+        d = np.asarray(dirichlet)
+        vectors = np.asarray(vectors, np.float64)
+        if d.shape != self.grid.shape or np.shape(x) != self.grid.shape or vectors.shape[1:] != self.grid.shape:
+            raise ValueError(f"dirichlet, x, vectors: expected (.., {self.grid.shape}), got {d.shape}, "
+                             f"{np.shape(x)}, {vectors.shape}")
+        fixed = d != 0
+        start = np.where(fixed, (d == 1).astype(np.float64), np.asarray(x, np.float64))
+        ws = _workspace(self.grid.ndim, self.cells)
+        ws.bind(self.levels)
+        ws.load(np.ascontiguousarray(kappa, dtype=np.float64), fixed.astype(np.int8), start, self._weights)
+        ws._residual(ws.res, False)
+        r = np.empty(self.grid.shape, np.float64)
+        ws._get(ws.res, r)
+        av = np.empty_like(vectors)
+        for i in range(len(vectors)):
+            ws._set_direction(np.ascontiguousarray(vectors[i]))
+            ws._matvec()
+            ws._get(ws.q, av[i])
+        return r, av
 
     # -- for benchmarks -----------------------------------------------------------------------
 

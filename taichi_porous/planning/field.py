@@ -26,6 +26,7 @@ class FieldOptions:
     kappa_solid: float = 1e-4
     kappa_min: float = 1e-3
     risk_power: float = 2.0
+    surrogate: object = None  # a surrogate.Basis on this grid: MGPCG starts from its reduced solution
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,36 @@ def dirichlet_mask(grid: Grid, start, goal, radius: float) -> np.ndarray:
     return mask
 
 
+def problem(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: FieldOptions = FieldOptions()):
+    """(kappa float64 (nx, ny, nz), dirichlet int8 (nx, ny, nz)) of one agent's Darcy problem."""
+    kappa = perm.permeability(risk, solid, kappa_solid=options.kappa_solid, kappa_min=options.kappa_min,
+                              power=options.risk_power)
+    return kappa, dirichlet_mask(grid, start, goal, ball_radius(grid, options))
+
+
+def potential(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: FieldOptions = FieldOptions(),
+              tol: float | None = None, kappa=None, dirichlet=None) -> poisson.SolveResult:
+    """Solve one agent's problem (``problem`` unless kappa and dirichlet are given) to ``tol``
+    (default ``options.tol``), from the surrogate's reduced solution when ``options.surrogate``."""
+    if kappa is None:
+        kappa, dirichlet = problem(grid, solid, start, goal, risk, options)
+    tol = options.tol if tol is None else tol
+    solver = poisson.solver_for(grid)
+    x0 = None
+    if options.surrogate is not None:
+        from .. import surrogate
+
+        x0 = surrogate.guess(solver, options.surrogate, kappa, dirichlet)
+    try:
+        return solver.solve(kappa, dirichlet, method=options.solver, tol=tol, x0=x0)
+    except SolverError:
+        if options.solver != "mgpcg":
+            raise
+        # a float32 preconditioner can lose definiteness on extreme contrasts: plain multigrid
+        # (the same hierarchy, no CG recurrence) is the robust fallback
+        return solver.solve(kappa, dirichlet, method="mg", tol=tol, x0=x0)
+
+
 def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float, risk=None,
                 options: FieldOptions = FieldOptions()) -> Field:
     """Solve one source-sink Darcy problem and trace ``options.seeds`` streamlines.
@@ -74,18 +105,8 @@ def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float
     length cap (m), e.g. ``v_max * (T - t0)``.
     """
     r = ball_radius(grid, options)
-    kappa = perm.permeability(risk, solid, kappa_solid=options.kappa_solid, kappa_min=options.kappa_min,
-                              power=options.risk_power)
-    dirichlet = dirichlet_mask(grid, start, goal, r)
-    solver = poisson.solver_for(grid)
-    try:
-        result = solver.solve(kappa, dirichlet, method=options.solver, tol=options.tol)
-    except SolverError:
-        if options.solver != "mgpcg":
-            raise
-        # a float32 preconditioner can lose definiteness on extreme contrasts: plain multigrid
-        # (the same hierarchy, no CG recurrence) is the robust fallback
-        result = solver.solve(kappa, dirichlet, method="mg", tol=options.tol)
+    kappa, dirichlet = problem(grid, solid, start, goal, risk, options)
+    result = potential(grid, solid, start, goal, options=options, kappa=kappa, dirichlet=dirichlet)
     velocity = streamlines.darcy_velocity(grid, kappa, result.u)
     step = 0.5 * min(grid.spacing[: grid.ndim])
     max_points = int(np.ceil(max_length / step)) + 8
