@@ -378,7 +378,24 @@ def bench_plan(agents, seed, update_interval, as_json, arch):
     """Decentralized planning on a random 128x128x32 city: time per phase and peak memory per N."""
     from .bench import plan as bench_plan_mod
 
-    r = bench_plan_mod.run(_counts(agents), seed, update_interval, arch)
+    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch), as_json)
+
+
+@bench.command(name="scale")
+@click.option("--agents", default="100,300,1000", show_default=True, help="Comma-separated agent counts.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+@ARCH
+def bench_scale(agents, seed, update_interval, as_json, arch):
+    """Decentralized planning with updates on a random 128x128x16 city of 2 km: time, memory, growth."""
+    from .bench import plan as bench_plan_mod
+
+    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, bench_plan_mod.SCALE_CITY),
+                     as_json)
+
+
+def _print_plan_rows(r: dict, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(r))
         return

@@ -92,8 +92,11 @@ class Grid:
             inside &= (p[..., 2] >= lo[2] - tol) & (p[..., 2] <= hi[2] + tol)
         return inside
 
-    def coarsened(self) -> "Grid":
-        """Grid with every axis of more than one cell halved (rounded up), spacing doubled."""
-        shape = tuple((n + 1) // 2 if n > 1 else 1 for n in self.shape)
-        spacing = tuple(h * 2 if n > 1 else h for h, n in zip(self.spacing, self.shape))
+    def coarsened(self, axes=None) -> "Grid":
+        """Grid with ``axes`` (default: every axis of more than one cell) halved (rounded up) and
+        their spacing doubled; axes of one cell stay."""
+        axes = range(3) if axes is None else axes
+        halve = [a in axes and self.shape[a] > 1 for a in range(3)]
+        shape = tuple((n + 1) // 2 if hv else n for n, hv in zip(self.shape, halve))
+        spacing = tuple(h * 2 if hv else h for h, hv in zip(self.spacing, halve))
         return Grid(self.origin, spacing, shape)

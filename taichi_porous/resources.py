@@ -14,7 +14,8 @@ occupancy      count grid (int16) + scratch (uint8) over slabs x cells; the dece
                (``Occupancy.occupied_fraction``, one float32 per cell); inspection copies
 streamlines    per cached tracer: padded 3-vector velocity, solid; per call the points written
 families       candidate families (candidates x vertices x 3 float64) kept per agent, their
-               build transients, forbidden (candidates x slabs x vertices) and the speed search
+               build transients, forbidden (candidates x slabs x vertices) and the speed search;
+               each agent's last potential (float32, the next solve's warm start)
 verification   the plan as JSON and Python lists, and the verifier's arrays (per agent and sample)
 total          the sum
 =============  ==================================================================================
@@ -176,6 +177,8 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     pmax = max(verts)
     search = c * k * pmax * 2 + c * (k + 2) * ((pmax + 31) // 32 * 4 + 8) + c * (pmax + 1) * 4
     families = kept + build + search
+    if options.warm_start:  # Context.warm_starts: one float32 potential per agent and goal solved
+        families += 4 * n * (sum(goals) if method == "decentralized" else len(agents))
 
     out = {"kernels": KERNEL_BYTES, "grid_fields": int(grid_fields), "solver": int(solver),
            "occupancy": int(occupancy), "streamlines": int(streamlines), "families": int(families),

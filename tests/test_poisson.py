@@ -131,6 +131,24 @@ def test_odd_sizes_and_warm_start():
     assert poisson.solver_for(grid) is solver
 
 
+@pytest.mark.parametrize("ratio", [1.0, 2.9, 3.5, 8.0])
+def test_flat_cells_converge_and_agree_with_spsolve(ratio):
+    """Cells ``ratio`` times wider than tall (a city over kilometres with few layers): halving
+    every axis made the cycle diverge at 4; semi-coarsening keeps MGPCG and MG convergent."""
+    rng = np.random.default_rng(3)
+    grid = Grid((0.0, 0.0, 0.0), (ratio, ratio, 1.0), (32, 32, 8))
+    kappa = np.where(rng.random(grid.shape) < 0.15, 1e-4, 1.0) * np.exp(0.3 * rng.normal(size=grid.shape))
+    dirichlet = np.zeros(grid.shape, np.int8)
+    dirichlet[2:4, 2:4, 3:5] = 1
+    dirichlet[-4:-2, -4:-2, 3:5] = 2
+    kappa[dirichlet != 0] = 1.0
+    u_ref = ref.spsolve(ref.assemble_dirichlet(grid, kappa, dirichlet))
+    for method in ("mgpcg", "mg"):
+        res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-7)
+        assert res.iterations <= (20 if method == "mgpcg" else 40), (method, res.iterations)
+        assert np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-5
+
+
 @pytest.mark.parametrize("planar", [False, True])
 def test_fused_small_levels_match_launches_per_level(planar):
     """The one-launch cycle of the small levels (W visits included) does what the launches per

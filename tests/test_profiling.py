@@ -3,6 +3,7 @@ profiler is a ti.init option; onboard needs a one-thread runtime), so these test
 results and errors cross the process boundary."""
 import math
 
+import numpy as np
 import pytest
 
 from taichi_porous import profiling, scenario
@@ -79,3 +80,18 @@ def test_onboard_unknown_agent_fails_before_spawning():
 def test_profile_errors_come_back_as_runtime_errors():
     with pytest.raises(ValueError):
         profiling.profile(_small(), "no-such-method")
+
+
+def test_bench_scale_rows_and_growth_exponent():
+    """`bench scale`'s machinery on a small city: one spawned process per N, phases, peak memory
+    and a finite growth exponent."""
+    from taichi_porous.bench import plan as bench_plan
+
+    city = dict(bench_plan.SCALE_CITY, cells=(32, 32, 8))
+    r = bench_plan.run([2, 4], seed=1, update_interval=30.0, city=city)
+    assert [row["agents"] for row in r["rows"]] == [2, 4] and r["grid"] == [32, 32, 8]
+    for row in r["rows"]:
+        assert row["status"] in ("solved", "infeasible") and row["wall_seconds"] > 0
+        assert row["peak_rss_mb"] > 50 and row["phases"]["fields"] > 0
+        assert row["verified"] == (row["status"] == "solved")
+    assert np.isfinite(r["growth_exponent"])

@@ -1,45 +1,66 @@
-"""``taichi-porous bench plan``: a random 3D city (128 x 128 x 32 cells, towers), N agents,
-decentralized planning; wall time per phase and peak memory, each N in a fresh spawned process
-(so peaks do not mix and Taichi is initialised once per process)."""
+"""``taichi-porous bench plan``: a random 3D city (128 x 128 x 32 cells over 1 km, towers), N
+agents, decentralized planning; ``bench scale``: the same on 128 x 128 x 16 cells over 2 km (room
+for 1000 starts 30 m apart) with information updates. Wall time per phase and peak memory, each N
+in a fresh spawned process (so peaks do not mix and Taichi is initialised once per process), and
+the growth exponent of wall time in N (least squares in log-log)."""
 from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import queue
 import sys
 import time
 
 from ..resources import peak_rss_bytes
 
 
-def _one(agents: int, seed: int, update_interval, arch, queue) -> None:
+PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0)}
+SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers": 48}
+
+
+def _one(agents: int, seed: int, update_interval, arch, city, out) -> None:
     from .. import runtime, scenario
     from ..cli import _planner_options, run_plan
     from .scenarios import random_city
 
     runtime.init(arch or "cpu")
-    s = scenario.from_dict(random_city(agents, seed))
+    s = scenario.from_dict(random_city(agents, seed, **city))
     t0 = time.perf_counter()
-    plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1), None)
+    try:
+        plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1), None)
+    except Exception as exc:  # reported as a row: the other N still run
+        out.put({"agents": agents, "seed": seed, "status": "error", "arrived": 0, "verified": False,
+                 "wall_seconds": time.perf_counter() - t0, "phases": {}, "peak_rss_mb": peak_rss_bytes() / 2**20,
+                 "failures": [f"{type(exc).__name__}: {exc}"]})
+        return
     wall = time.perf_counter() - t0
     phases = dict(plan.metrics.get("phases", {}))
     phases["verification"] = wall - plan.metrics["wall_seconds"]
-    queue.put({"agents": agents, "seed": seed, "status": plan.status,
-               "arrived": sum(a.arrived_at is not None for a in plan.agents),
-               "verified": report.ok, "wall_seconds": wall, "phases": phases,
-               "peak_rss_mb": peak_rss_bytes() / 2**20,
-               "failures": [f["reason"] for f in plan.failures][:3]})
+    out.put({"agents": agents, "seed": seed, "status": plan.status,
+             "arrived": sum(a.arrived_at is not None for a in plan.agents),
+             "verified": report.ok, "wall_seconds": wall, "phases": phases,
+             "peak_rss_mb": peak_rss_bytes() / 2**20,
+             "failures": [f["reason"] for f in plan.failures][:3]})
 
 
-def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None) -> dict:
+def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None) -> dict:
+    city = dict(PLAN_CITY if city is None else city)
     ctx = mp.get_context("spawn")
     rows = []
     for n in agents:
         q = ctx.Queue()
-        p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, q))
+        p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, q))
         p.start()
-        rows.append(q.get())
+        while True:  # a child that dies (killed, out of memory) must not leave us waiting
+            try:
+                rows.append(q.get(timeout=1.0))
+                break
+            except queue.Empty:
+                if not p.is_alive():
+                    raise RuntimeError(f"bench process for {n} agents died (exit code {p.exitcode})") from None
         p.join()
-    out = {"grid": [128, 128, 32], "rows": rows}
+    out = {"grid": list(city["cells"]), "size_m": list(city["size"]), "update_interval": update_interval,
+           "rows": rows}
     if len(rows) >= 2:
         import numpy as np
 

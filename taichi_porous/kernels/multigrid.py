@@ -13,9 +13,10 @@ instead, so ``(A e)_c = sum_faces G (e_c - e_nb) + sink_c e_c`` and Dirichlet ce
 are decoupled, their correction 0. A Dirichlet cell's own sink is 1 and its right-hand side 0, so
 relaxation keeps its correction at 0 without reading the mask.
 
-Coarsening. Each axis with more than one cell is halved, rounded up. A coarse face conductance
-is half the sum of the fine conductances it covers (the fine face kappas averaged over the coarse
-face, rediscretised at twice the spacing); a coarse sink is the sum of its children's, so the
+Coarsening. Each axis with more than one cell is halved, rounded up, except on flat cells, where
+only the short axes are halved until the cells are near cubes (``coarsened_axes``). A coarse face
+conductance is the sum of the fine conductances it covers, halved when its axis is (the fine
+face kappas averaged over the coarse face, rediscretised at the coarse spacing); a coarse sink is the sum of its children's, so the
 coarse grid conducts into the Dirichlet set exactly what the fine grid does (with a few Dirichlet
 cells the slowest error is almost constant, and this is what damps it); a coarse cell is Dirichlet
 when all its children are.
@@ -47,6 +48,7 @@ from ..grid import Grid
 GEOM = ti.types.vector(7, ti.i32)  # (offset, nx, ny, nz, stride_x, stride_y, stride_z)
 COARSEST_MAX_CELLS_PER_AXIS = 4
 FUSE_MAX_CELLS_CPU = 16384  # see Hierarchy.__init__
+SEMI_COARSENING_RATIO = 3.0  # see coarsened_axes
 # child offsets within a coarse cell, per dimension
 _OFFSETS = {2: tuple((i, j, 0) for i in (0, 1) for j in (0, 1)),
             3: tuple((i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1))}
@@ -85,13 +87,26 @@ class Layout:
         return self.shape[0] * self.shape[1] * self.shape[2]
 
 
+def coarsened_axes(grid: Grid) -> tuple[int, ...]:
+    """The axes the next level halves: those of more than one cell whose spacing is at most
+    SEMI_COARSENING_RATIO x the finest such spacing. On flat cells (h_z << h_x) a point smoother
+    only smooths along the strong (short) direction, and halving every axis then made the cycle
+    diverge (h_x / h_z = 4; 2.9 still converges, tested); halving the short axes first until the
+    cells are near cubes keeps it convergent (semi-coarsening). Below the ratio every axis is
+    halved: on a 2:1 city grid semi-coarsening took 4 MGPCG iterations instead of 9 but no less
+    time (its extra level is half the fine grid)."""
+    active = [a for a in range(3) if grid.shape[a] > 1]
+    h_min = min(grid.spacing[a] for a in active)
+    return tuple(a for a in active if grid.spacing[a] <= SEMI_COARSENING_RATIO * h_min)
+
+
 def layouts(grid: Grid) -> list[Layout]:
     """Levels from ``grid`` down to the first with at most COARSEST_MAX_CELLS_PER_AXIS per axis,
     stored one after the other from flat index 0."""
     out = [Layout.of(grid.shape, 0, grid.planar)]
     g = grid
     while max(g.shape) > COARSEST_MAX_CELLS_PER_AXIS:
-        g = g.coarsened()
+        g = g.coarsened(coarsened_axes(g))
         out.append(Layout.of(g.shape, out[-1].offset + out[-1].size, grid.planar))
     return out
 
@@ -295,18 +310,19 @@ class Hierarchy:
     # -- transfers ----------------------------------------------------------------------------
 
     @ti.func
-    def _child(self, I, gf, d: ti.template()):
-        """(exists, flat index) of the child of coarse cell I at offset d (0 or 1 per axis, static)
-        in fine level gf; an axis of one fine cell is not coarsened."""
+    def _child(self, I, gc, gf, d: ti.template()):
+        """(exists, flat index, index) of the child of coarse cell I (level gc) at offset d (0 or 1
+        per axis, static) in fine level gf; an axis this coarsening does not halve (as many
+        coarse cells as fine) keeps its index."""
         ok = True
         J = ti.Vector([I[0], I[1], I[2]])
         for a in ti.static(range(3)):
-            if gf[1 + a] > 1:
+            if gc[1 + a] < gf[1 + a]:
                 J[a] = 2 * I[a] + d[a]
                 ok = ok and J[a] < gf[1 + a]
             elif ti.static(d[a] == 1):
                 ok = False
-        return ok, flat_index(gf, J[0], J[1], J[2])
+        return ok, flat_index(gf, J[0], J[1], J[2]), J
 
     @ti.func
     def _coarsen_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gf):
@@ -314,22 +330,27 @@ class Hierarchy:
         sk = ti.cast(0, self.real)
         faces = ti.Vector([0.0, 0.0, 0.0], dt=self.real)
         for d in ti.static(_OFFSETS[self.dim]):
-            ok, f = self._child(I, gf, d)
+            ok, f, _J = self._child(I, g, gf, d)
             if ok:
                 m = ti.min(m, ti.cast(self.mask[f] != 0, ti.i32))
                 if self.mask[f] == 0:
                     sk += self.sink[f]
-                # children on the +a side carry the fine faces of the coarse +a face; a coarse
-                # cell without such a child is the last along a: that face is the wall
+                # children on the +a side carry the fine faces of the coarse +a face (all children
+                # do when a is not halved); a coarse cell without such a child is the last along a:
+                # that face is the wall
                 for a in ti.static(range(self.dim)):
-                    if ti.static(d[a] == 1):
+                    if ti.static(d[a] == 1) or g[1 + a] == gf[1 + a]:
                         faces[a] += ti.static((self.c0, self.c1, self.c2)[a])[f]
         self.mask[c] = ti.cast(m, ti.i8)
         self.sink[c] = sk if m == 0 else 1
-        self.c0[c] = 0.5 * faces[0]
-        self.c1[c] = 0.5 * faces[1]
+        # summed over the face: the area ratio; divided by the distance ratio (2 where halved)
+        for a in ti.static(range(self.dim)):
+            if g[1 + a] < gf[1 + a]:
+                faces[a] *= 0.5
+        self.c0[c] = faces[0]
+        self.c1[c] = faces[1]
         if ti.static(self.dim == 3):
-            self.c2[c] = 0.5 * faces[2]
+            self.c2[c] = faces[2]
 
     @ti.kernel
     def _coarsen(self, fine: ti.i32):
@@ -344,9 +365,9 @@ class Hierarchy:
         acc = ti.cast(0, self.real)
         if self.mask[c] == 0:
             for d in ti.static(_OFFSETS[self.dim]):
-                ok, f = self._child(I, gf, d)
+                ok, f, J = self._child(I, g, gf, d)
                 if ti.static(red_only):
-                    ok = ok and (2 * (I[0] + I[1] + I[2]) + d[0] + d[1] + d[2]) % 2 == 0
+                    ok = ok and (J[0] + J[1] + J[2]) % 2 == 0
                 if ok and self.mask[f] == 0:
                     s, diag = self.apply(self.e, f, gf)
                     acc += self.r[f] + s
@@ -362,7 +383,7 @@ class Hierarchy:
         if self.mask[c] == 0:
             J = ti.Vector([I[0], I[1], I[2]])
             for a in ti.static(range(3)):
-                if g[1 + a] > 1:
+                if gc[1 + a] < g[1 + a]:
                     J[a] = I[a] >> 1
             self.e[c] = self.e[c] + self.e[flat_index(gc, J[0], J[1], J[2])]
 

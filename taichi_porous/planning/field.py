@@ -75,15 +75,15 @@ def problem(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: Fiel
 
 
 def potential(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: FieldOptions = FieldOptions(),
-              tol: float | None = None, kappa=None, dirichlet=None) -> poisson.SolveResult:
+              tol: float | None = None, kappa=None, dirichlet=None, x0=None) -> poisson.SolveResult:
     """Solve one agent's problem (``problem`` unless kappa and dirichlet are given) to ``tol``
-    (default ``options.tol``), from the surrogate's reduced solution when ``options.surrogate``."""
+    (default ``options.tol``) from ``x0`` (nx, ny, nz), else from the surrogate's reduced solution
+    when ``options.surrogate``, else from zero."""
     if kappa is None:
         kappa, dirichlet = problem(grid, solid, start, goal, risk, options)
     tol = options.tol if tol is None else tol
     solver = poisson.solver_for(grid)
-    x0 = None
-    if options.surrogate is not None:
+    if x0 is None and options.surrogate is not None:
         from .. import surrogate
 
         x0 = surrogate.guess(solver, options.surrogate, kappa, dirichlet)
@@ -98,15 +98,15 @@ def potential(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: Fi
 
 
 def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float, risk=None,
-                options: FieldOptions = FieldOptions()) -> Field:
+                options: FieldOptions = FieldOptions(), x0=None) -> Field:
     """Solve one source-sink Darcy problem and trace ``options.seeds`` streamlines.
 
     solid: bool (nx, ny, nz); risk: float (nx, ny, nz) in [0, 1] or None; max_length: streamline
-    length cap (m), e.g. ``v_max * (T - t0)``.
+    length cap (m), e.g. ``v_max * (T - t0)``; x0: initial guess of the potential (see ``potential``).
     """
     r = ball_radius(grid, options)
     kappa, dirichlet = problem(grid, solid, start, goal, risk, options)
-    result = potential(grid, solid, start, goal, options=options, kappa=kappa, dirichlet=dirichlet)
+    result = potential(grid, solid, start, goal, options=options, kappa=kappa, dirichlet=dirichlet, x0=x0)
     velocity = streamlines.darcy_velocity(grid, kappa, result.u)
     step = 0.5 * min(grid.spacing[: grid.ndim])
     max_points = int(np.ceil(max_length / step)) + 8

@@ -34,6 +34,9 @@ class PlannerOptions:
     # decentralized: whom an agent avoids. "priority": the prediction sets of higher-priority agents
     # only (one side of each pair suffices for separation); "all": every other agent's (the paper's)
     yield_to: str = "priority"
+    # each solve starts from the agent's previous potential (rounds, updates): a function of
+    # shared information like everything else, and the same solution to the solver's tolerance
+    warm_start: bool = True
 
 
 @dataclass
@@ -91,6 +94,7 @@ class Context:
     inspection: dict = field(default_factory=dict)  # agent id -> dict of AgentInspection fields
     solver_iterations: list = field(default_factory=list)
     solver_residuals: list = field(default_factory=list)
+    warm_starts: dict = field(default_factory=dict)  # (agent id, goal index) -> float32 last potential
     components: np.ndarray | None = None  # int labels of the free cells' connected components (lazy)
 
     @staticmethod
@@ -140,8 +144,12 @@ def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int 
     goal = ctx.planar_point(goal)
     if max_length <= 0:
         return Family.empty()
+    key = (agent.id, goal_index)
     with ctx.timer.phase("fields"):
-        f = solve_field(ctx.grid, ctx.solid, start, goal, max_length=max_length, risk=risk, options=o.field)
+        f = solve_field(ctx.grid, ctx.solid, start, goal, max_length=max_length, risk=risk, options=o.field,
+                        x0=ctx.warm_starts.get(key) if o.warm_start else None)
+    if o.warm_start:
+        ctx.warm_starts[key] = f.u.astype(np.float32)
     if ctx.inspect and agent.id not in ctx.inspection:
         kz = int(ctx.grid.cell_of(start)[2])
         ctx.inspection[agent.id] = {"pressure_slice": f.u[:, :, kz].copy(), "slice_z": float(start[2]),
