@@ -130,15 +130,11 @@ def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="pri
                           family_slack=slack, inspect=inspect, yield_to=yield_to)
 
 
-def _basis_for(path, s):
-    """The surrogate basis at ``path``, checked against scenario ``s``'s grid (exit 2 if not)."""
-    from . import surrogate
-
-    basis = surrogate.load(path)
+def _check_basis(basis, path, s):
+    """Exit 2 unless the surrogate ``basis`` (read from ``path``) lies on scenario ``s``'s grid."""
     if not basis.fits(s.grid):
         raise InputError(path, "shape", list(basis.shape),
                          f"a basis on the scenario's grid {list(s.grid.shape)} (same spacing and origin)")
-    return basis
 
 
 def run_plan(s, method, options, progress=None, priority_order=None):
@@ -237,7 +233,12 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     from .io import export
     from .io import plan as plan_io
 
-    basis = _basis_for(basis_path, s) if basis_path else None
+    basis = None
+    if basis_path:
+        from . import surrogate
+
+        basis = surrogate.load(basis_path)
+        _check_basis(basis, basis_path, s)
     progress = None if quiet else _progress()
     order = priority_order.split(",") if priority_order else None
     options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
@@ -428,8 +429,7 @@ def surrogate_build(scenario_paths, out, modes, arch):
     scenarios = [_load(p) for p in scenario_paths]
     first = scenarios[0].grid
     for p, s in zip(scenario_paths, scenarios):
-        if s.grid.shape != first.shape or not np.allclose(s.grid.spacing, first.spacing) \
-                or not np.allclose(s.grid.origin, first.origin):
+        if not s.grid.same_cells(first):
             raise InputError(p, "domain", list(s.grid.shape), f"the grid of {scenario_paths[0]} ({list(first.shape)})")
     _init(arch)
     t0 = time.perf_counter()
@@ -461,7 +461,7 @@ def surrogate_check(basis_path, scenario_paths, as_json, arch):
     scenarios = [(p, _load(p)) for p in scenario_paths]
     basis = surrogate.load(basis_path)
     for p, s in scenarios:
-        _basis_for(basis_path, s)
+        _check_basis(basis, basis_path, s)
     _init(arch)
     rows = []
     for p, s in scenarios:

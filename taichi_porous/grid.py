@@ -92,6 +92,11 @@ class Grid:
             inside &= (p[..., 2] >= lo[2] - tol) & (p[..., 2] <= hi[2] + tol)
         return inside
 
+    def same_cells(self, other: "Grid") -> bool:
+        """The same cells: equal shape, spacing and origin up to float rounding."""
+        return (tuple(self.shape) == tuple(other.shape) and np.allclose(self.spacing, other.spacing)
+                and np.allclose(self.origin, other.origin))
+
     def coarsened(self, axes=None) -> "Grid":
         """Grid with ``axes`` (default: every axis of more than one cell) halved (rounded up) and
         their spacing doubled; axes of one cell stay."""

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
+from .grid import Grid
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,8 +42,7 @@ class Basis:
     sources: tuple
 
     def fits(self, grid) -> bool:
-        return (tuple(self.shape) == tuple(grid.shape) and np.allclose(self.spacing, grid.spacing)
-                and np.allclose(self.origin, grid.origin))
+        return Grid(self.origin, self.spacing, self.shape).same_cells(grid)
 
     def to_bytes(self) -> bytes:
         buf = io.BytesIO()
@@ -145,7 +145,7 @@ def check(basis: Basis, scenario) -> list[dict]:
         kappa, dirichlet = problem(ctx.grid, ctx.solid, ctx.planar_point(a.start), ctx.planar_point(a.goal))
         if i == 0:  # compile (or load) the kernels outside the timings
             guess(solver, basis, kappa, dirichlet)
-            solver.solve(kappa, dirichlet, x0=kappa * 0)
+            solver.solve(kappa, dirichlet, x0=np.zeros_like(kappa))
         cold = solver.solve(kappa, dirichlet)
         t0 = time.perf_counter()
         x0 = guess(solver, basis, kappa, dirichlet)

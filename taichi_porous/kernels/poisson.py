@@ -405,12 +405,7 @@ class PoissonSolver:
             raise ValueError("values and x0 must be finite")
         kappa64 = np.ascontiguousarray(kappa, dtype=np.float64)
 
-        ws = _workspace(self.grid.ndim, self.cells)
-        ws.bind(self.levels)
-        mg = ws.mg
-        mg.nu, mg.gamma, mg.omega = self.mg_nu, self.mg_gamma, self.mg_omega
-        mg.coarse_sweeps, mg.w_min_cells = self.coarse_sweeps, self.mg_w_min_cells
-        bnorm = math.sqrt(ws.load(kappa64, fixed.astype(np.int8), start, self._weights))
+        ws, bnorm = self._load(kappa64, fixed, start)
         if bnorm == 0.0:  # every Dirichlet neighbour is 0: so is every free cell
             u = np.where(fixed, start, 0.0)
             return SolveResult(u, method, 0, 0.0, (0.0,), time.perf_counter() - t0)
@@ -433,6 +428,15 @@ class PoissonSolver:
         ws.extract(u)
         return SolveResult(u, method, len(history) - 1, relres, tuple(history), time.perf_counter() - t0)
 
+    def _load(self, kappa64: np.ndarray, fixed: np.ndarray, start: np.ndarray):
+        """Bind the process's workspace to this grid and load the problem: (workspace, ||b||)."""
+        ws = _workspace(self.grid.ndim, self.cells)
+        ws.bind(self.levels)
+        mg = ws.mg
+        mg.nu, mg.gamma, mg.omega = self.mg_nu, self.mg_gamma, self.mg_omega
+        mg.coarse_sweeps, mg.w_min_cells = self.coarse_sweeps, self.mg_w_min_cells
+        return ws, math.sqrt(ws.load(kappa64, fixed.astype(np.int8), start, self._weights))
+
     def products(self, kappa: np.ndarray, dirichlet: np.ndarray, x: np.ndarray, vectors: np.ndarray):
         """The operator of ``solve(kappa, dirichlet)`` applied without solving, for reduced models:
         returns (r, av) with r (nx, ny, nz) = b - A x on the free cells (0 on Dirichlet cells; x's
@@ -446,9 +450,7 @@ class PoissonSolver:
                              f"{np.shape(x)}, {vectors.shape}")
         fixed = d != 0
         start = np.where(fixed, (d == 1).astype(np.float64), np.asarray(x, np.float64))
-        ws = _workspace(self.grid.ndim, self.cells)
-        ws.bind(self.levels)
-        ws.load(np.ascontiguousarray(kappa, dtype=np.float64), fixed.astype(np.int8), start, self._weights)
+        ws, _bnorm = self._load(np.ascontiguousarray(kappa, dtype=np.float64), fixed, start)
         ws._residual(ws.res, False)
         r = np.empty(self.grid.shape, np.float64)
         ws._get(ws.res, r)
