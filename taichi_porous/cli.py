@@ -137,8 +137,9 @@ def _check_basis(basis, path, s):
                          f"a basis on the scenario's grid {list(s.grid.shape)} (same spacing and origin)")
 
 
-def run_plan(s, method, options, progress=None, priority_order=None):
-    """Plan with ``method`` and verify; returns (Plan, verify Report, Inspection | None)."""
+def run_plan(s, method, options, progress=None, priority_order=None, engine=None):
+    """Plan with ``method`` and verify; returns (Plan, verify Report, Inspection | None).
+    ``engine`` (``engine.Local`` by default) computes the agents' families."""
     from dataclasses import replace
     from functools import partial
 
@@ -149,6 +150,8 @@ def run_plan(s, method, options, progress=None, priority_order=None):
     planner = import_module(f"taichi_porous.planning.{method}").plan
     if method in ("sequential", "decentralized"):
         planner = partial(planner, order=priority_order)
+    if engine is not None:
+        planner = partial(planner, engine=engine)
     t0 = time.perf_counter()
     result = planner(s, options, progress=progress)
     wall = time.perf_counter() - t0
@@ -156,6 +159,8 @@ def run_plan(s, method, options, progress=None, priority_order=None):
     report = verify.verify(s, json.loads(json.dumps(plan.to_dict())))
     metrics = dict(plan.metrics)
     metrics["wall_seconds"] = wall
+    if engine is not None:
+        metrics["engine"] = engine.describe()
     sep = next((c for c in report.checks if c.name == "separation"), None)
     if sep is not None:
         metrics["min_separation"] = sep.worst
@@ -218,11 +223,16 @@ def _summary(plan, report) -> str:
 @click.option("--max-memory", default=None, help="Memory budget, e.g. 8G (default: half of physical memory).")
 @click.option("--surrogate", "basis_path", type=click.Path(dir_okay=False), default=None,
               help="POD basis (`surrogate build`): every Darcy solve starts from its reduced solution.")
+@click.option("--engine", "engine_name", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="Where the agents' fields run: this process, or Ray workers (pip install taichi-porous[ray]).")
+@click.option("--address", default=None, help="Ray cluster to join (auto, ray://HOST:10001); default: a local instance.")
+@click.option("--workers", type=click.IntRange(1, 100000), default=None,
+              help="Ray workers (default: one per CPU of the cluster, one Taichi thread each).")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
 def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, yield_to,
-         rrd_path, png_path, data_dir, max_memory, basis_path, quiet, arch, precision):
+         rrd_path, png_path, data_dir, max_memory, basis_path, engine_name, address, workers, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
     from . import resources
 
@@ -243,7 +253,11 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     order = priority_order.split(",") if priority_order else None
     options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
                                yield_to=yield_to, surrogate=basis)
-    p, report, inspection = run_plan(s, method, options, progress, order)
+    engine = _engine(engine_name, address, workers, method)
+    try:
+        p, report, inspection = run_plan(s, method, options, progress, order, engine)
+    finally:
+        engine.close()
     if progress:
         progress.done()
     plan_io.write(p, out)
@@ -253,6 +267,23 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     click.echo(_summary(p, report))
     if p.status != "solved":
         sys.exit(3)
+
+
+def _engine(name, address, workers, method):
+    """The engine of ``plan --engine``; exit 2 for Ray without Ray installed or with ``milp``."""
+    from . import engine
+
+    if name == "local":
+        if address or workers:
+            raise InputError("<command line>", "--address" if address else "--workers", address or workers,
+                             "--engine ray")
+        return engine.Local()
+    if method == "milp":
+        raise InputError("<command line>", "--engine", name, "local with --method milp (one MILP, no per-agent work)")
+    try:
+        return engine.engine_for(name, address, workers)
+    except ImportError as exc:
+        raise InputError("<command line>", "--engine", name, f"Ray installed ({exc})") from None
 
 
 class _progress:
@@ -373,40 +404,60 @@ def bench_trace(seeds, as_json, arch):
 @click.option("--agents", default="10,100", show_default=True, help="Comma-separated agent counts.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=None)
+@click.option("--engines", default="local", show_default=True,
+              help="Comma-separated: local, ray. With two, each N runs with both and the wall-time ratio is printed.")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_plan(agents, seed, update_interval, as_json, arch):
+def bench_plan(agents, seed, update_interval, engines, as_json, arch):
     """Decentralized planning on a random 128x128x32 city: time per phase and peak memory per N."""
     from .bench import plan as bench_plan_mod
 
-    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch), as_json)
+    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, engines=_engines(engines)),
+                     as_json)
 
 
 @bench.command(name="scale")
 @click.option("--agents", default="100,300,1000", show_default=True, help="Comma-separated agent counts.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True)
+@click.option("--engines", default="local", show_default=True, help="Comma-separated: local, ray (as bench plan).")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_scale(agents, seed, update_interval, as_json, arch):
+def bench_scale(agents, seed, update_interval, engines, as_json, arch):
     """Decentralized planning with updates on a random 128x128x16 city of 2 km: time, memory, growth."""
     from .bench import plan as bench_plan_mod
 
-    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, bench_plan_mod.SCALE_CITY),
-                     as_json)
+    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, bench_plan_mod.SCALE_CITY,
+                                        _engines(engines)), as_json)
+
+
+def _engines(text: str) -> tuple:
+    from .engine import ENGINES, engine_for
+
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    if not names or any(n not in ENGINES for n in names) or len(set(names)) != len(names):
+        raise InputError("<command line>", "--engines", text, f"distinct names among {', '.join(ENGINES)}")
+    for n in names:
+        try:
+            engine_for(n)
+        except ImportError as exc:
+            raise InputError("<command line>", "--engines", text, f"Ray installed ({exc})") from None
+    return names
 
 
 def _print_plan_rows(r: dict, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(r))
         return
-    click.echo(f"{'agents':>7} {'status':>10} {'arrived':>8} {'wall s':>8} {'peak MB':>8}  phases (s)")
+    click.echo(f"{'agents':>7} {'engine':>6} {'status':>10} {'arrived':>8} {'wall s':>8} {'peak MB':>8}  phases (s)")
     for row in r["rows"]:
         ph = ", ".join(f"{k} {v:.2f}" for k, v in row["phases"].items())
-        click.echo(f"{row['agents']:>7} {row['status']:>10} {row['arrived']:>8} {row['wall_seconds']:>8.2f} "
-                   f"{row['peak_rss_mb']:>8.0f}  {ph}")
+        click.echo(f"{row['agents']:>7} {row['engine']:>6} {row['status']:>10} {row['arrived']:>8} "
+                   f"{row['wall_seconds']:>8.2f} {row['peak_rss_mb']:>8.0f}  {ph}")
     if "growth_exponent" in r:
         click.echo(f"growth exponent of wall time in N: {r['growth_exponent']:.2f}")
+    for name, by_n in r.get("wall_ratio", {}).items():
+        click.echo(f"wall time {name}: " + ", ".join(f"N={n} {v:.2f}" for n, v in by_n.items()))
 
 
 @main.group(name="surrogate")

@@ -202,7 +202,7 @@ def profile(scenario, method: str = "decentralized", options=None, onboard_agent
 # ------------------------------------------------------------------------------------ onboard
 def _onboard_once(scenario, agent_id: str, options) -> dict:
     """Replan ``agent_id`` at t = 0 from shared information only (module docstring)."""
-    from .planning.decentralized import _shared_family
+    from .planning.single import shared_family
     from .planning.single import AgentState, Context, choose, forbidden_for, mark
 
     t0 = time.perf_counter()
@@ -214,13 +214,13 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
     for other in scenario.agents:
         if other.id == me.id:
             continue
-        fam, _ = _shared_family(ctx, other, state[other.id])
+        fam, _ = shared_family(ctx, other, state[other.id])
         with ctx.timer.phase("aggregation"):
             occ.clear_scratch()  # an empty family marks nothing: never add a stale scratch
             mark(ctx, other, state[other.id], fam)
             occ.add_scratch(+1)
             occ.clear_scratch()
-    _, own = _shared_family(ctx, me, state[me.id])
+    _, own = shared_family(ctx, me, state[me.id])
     with ctx.timer.phase("prediction_sets"):
         forbidden = forbidden_for(ctx, own)  # the scratch is empty and the agent is not in the count
     if options.update_interval:  # hard only over the commit window, as the planner does

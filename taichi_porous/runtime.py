@@ -85,6 +85,15 @@ def init(arch: str | None = None, precision: str | None = None, threads: int | N
     return _info
 
 
+def finish() -> None:
+    """Write the offline cache of the kernels compiled so far (Taichi does it at a normal exit; a
+    worker process that is killed would lose it) and release Taichi. ``init`` may follow."""
+    global _info, _thread
+    if _info is not None:
+        ti.reset()
+        _info = _thread = None
+
+
 def ensure() -> RuntimeInfo:
     """``init()`` with defaults unless already initialised; checks the calling thread."""
     if _info is None:

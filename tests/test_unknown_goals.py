@@ -5,7 +5,7 @@ import numpy as np
 from taichi_porous import scenario
 from taichi_porous.cli import _planner_options, run_plan
 from taichi_porous.planning.single import AgentState, Context, PlannerOptions
-from taichi_porous.planning import decentralized
+from taichi_porous.planning import single
 
 
 def _doc(candidates):
@@ -23,7 +23,7 @@ def test_shared_family_is_the_union_over_candidates_and_own_choice_is_the_true_g
     s = scenario.from_dict(_doc(True))
     ctx = Context.build(s, PlannerOptions())
     a = s.agent("a")
-    shared, own = decentralized._shared_family(ctx, a, AgentState(ctx.planar_point(a.start), 0.0))
+    shared, own = single.shared_family(ctx, a, AgentState(ctx.planar_point(a.start), 0.0))
     ends = shared.vertices[:, -1, :2]
     assert set(np.unique(shared.goal_index)) == {0, 1}
     assert np.allclose(ends[shared.goal_index == 1], [1.5, -1.0])

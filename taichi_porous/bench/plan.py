@@ -18,55 +18,73 @@ PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0)}
 SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers": 48}
 
 
-def _one(agents: int, seed: int, update_interval, arch, city, out) -> None:
+def _one(agents: int, seed: int, update_interval, arch, city, engine_name, out) -> None:
     from .. import runtime, scenario
     from ..cli import _planner_options, run_plan
+    from ..engine import engine_for
     from .scenarios import random_city
 
     runtime.init(arch or "cpu")
     s = scenario.from_dict(random_city(agents, seed, **city))
+    row = {"agents": agents, "seed": seed, "engine": engine_name}
+    engine = engine_for(engine_name)
     t0 = time.perf_counter()
     try:
-        plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1), None)
+        if engine_name != "local":
+            engine.start()  # Ray and its workers, timed apart from planning
+            row["engine_start_seconds"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+        plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1), None,
+                                   engine=engine)
     except Exception as exc:  # reported as a row: the other N still run
-        out.put({"agents": agents, "seed": seed, "status": "error", "arrived": 0, "verified": False,
+        out.put({**row, "status": "error", "arrived": 0, "verified": False,
                  "wall_seconds": time.perf_counter() - t0, "phases": {}, "peak_rss_mb": peak_rss_bytes() / 2**20,
                  "failures": [f"{type(exc).__name__}: {exc}"]})
         return
+    finally:
+        engine.close()
     wall = time.perf_counter() - t0
     phases = dict(plan.metrics.get("phases", {}))
     phases["verification"] = wall - plan.metrics["wall_seconds"]
-    out.put({"agents": agents, "seed": seed, "status": plan.status,
+    out.put({**row, "status": plan.status,
              "arrived": sum(a.arrived_at is not None for a in plan.agents),
              "verified": report.ok, "wall_seconds": wall, "phases": phases,
-             "peak_rss_mb": peak_rss_bytes() / 2**20,
+             "peak_rss_mb": peak_rss_bytes() / 2**20,  # this process only (not Ray's workers)
              "failures": [f["reason"] for f in plan.failures][:3]})
 
 
-def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None) -> dict:
+def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None, engines=("local",)) -> dict:
+    """One row per (N, engine), each in a fresh spawned process; with two engines, the ratio of
+    each N's wall time to the first engine's."""
     city = dict(PLAN_CITY if city is None else city)
     ctx = mp.get_context("spawn")
     rows = []
     for n in agents:
-        q = ctx.Queue()
-        p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, q))
-        p.start()
-        while True:  # a child that dies (killed, out of memory) must not leave us waiting
-            try:
-                rows.append(q.get(timeout=1.0))
-                break
-            except queue.Empty:
-                if not p.is_alive():
-                    raise RuntimeError(f"bench process for {n} agents died (exit code {p.exitcode})") from None
-        p.join()
+        for name in engines:
+            q = ctx.Queue()
+            p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, name, q))
+            p.start()
+            while True:  # a child that dies (killed, out of memory) must not leave us waiting
+                try:
+                    rows.append(q.get(timeout=1.0))
+                    break
+                except queue.Empty:
+                    if not p.is_alive():
+                        raise RuntimeError(f"bench process for {n} agents died (exit code {p.exitcode})") from None
+            p.join()
     out = {"grid": list(city["cells"]), "size_m": list(city["size"]), "update_interval": update_interval,
            "rows": rows}
-    if len(rows) >= 2:
+    base = [r for r in rows if r["engine"] == engines[0]]
+    if len(base) >= 2:
         import numpy as np
 
-        x = np.log([r["agents"] for r in rows])
-        y = np.log([r["wall_seconds"] for r in rows])
+        x = np.log([r["agents"] for r in base])
+        y = np.log([r["wall_seconds"] for r in base])
         out["growth_exponent"] = float(np.polyfit(x, y, 1)[0])
+    if len(engines) > 1:
+        wall = {(r["agents"], r["engine"]): r["wall_seconds"] for r in rows}
+        out["wall_ratio"] = {f"{name}/{engines[0]}": {str(n): wall[n, name] / wall[n, engines[0]] for n in agents}
+                             for name in engines[1:]}
     return out
 
 

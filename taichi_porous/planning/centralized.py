@@ -18,6 +18,7 @@ import numpy as np
 from ..kernels.levelset import LevelSetDensity
 from ..scenario import Scenario
 from .paths import Family
+from ..engine import FamilyTask, Local
 from .result import PlanResult, assemble
 from .sequential import plan as priority_plan
 from .sequential import priority_order
@@ -50,7 +51,9 @@ def _density_risk(ctx: Context, levelset, others: list, gain: float) -> np.ndarr
 
 
 def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None,
-         max_sweeps: int = 8) -> PlanResult:
+         max_sweeps: int = 8, engine=None) -> PlanResult:
+    """Plan all agents with shared trajectories; ``engine`` computes the initial (map-only)
+    families, the sweeps run in this process."""
     ctx = Context.build(scenario, options, "centralized")
     say = progress or (lambda msg: None)
     agents = scenario.agents
@@ -59,9 +62,9 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     choices = {}
     failures = []
     none_forbidden = lambda fam: np.zeros((fam.size, ctx.slabs.count, fam.vertices.shape[1]), bool)  # noqa: E731
-    for a in agents:
-        say(f"centralized: initial {a.id}")
-        static[a.id] = family(ctx, a, states[a.id], a.goal)
+    tasks = [FamilyTask(a, states[a.id], own_only=True) for a in agents]
+    for a, (fam, _) in zip(agents, (engine or Local()).families(ctx, tasks, lambda aid: say(f"centralized: field {aid}"))):
+        static[a.id] = fam
         c, reason = choose(ctx, a, states[a.id], static[a.id], none_forbidden(static[a.id]))
         if c is None:
             failures.append({"agent": a.id, "time": 0.0, "reason": reason})
@@ -119,7 +122,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     if history[-1] != 0:
         order = stuck_ids + [a.id for a in priority_order(scenario) if a.id not in stuck_ids]
         say(f"centralized: {max_sweeps} sweeps left conflicts; priority pass {','.join(order)}")
-        fallback = priority_plan(scenario, options, progress, order=order)
+        fallback = priority_plan(scenario, options, progress, order=order, engine=engine)
         sweeps = stuck or {"agent": "*", "time": 0.0, "reason": f"conflicts remain after {max_sweeps} sweeps"}
         plan = replace(fallback.plan, method="centralized",
                        failures=tuple(fallback.plan.failures) + ((sweeps,) if fallback.plan.failures else ()),

@@ -24,23 +24,12 @@ import numpy as np
 from ..scenario import Scenario
 from .result import PlanResult, assemble
 from .sequential import priority_order
-from .single import (AgentState, Context, PlannerOptions, choose, family, forbidden_for, goals_known_to_others,
-                     mark, record_prediction)
+from ..engine import FamilyTask, Local
+from .single import (AgentState, Context, PlannerOptions, choose, forbidden_for, mark, record_prediction,
+                     shared_family)
 
 
 _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
-
-
-def _shared_family(ctx, agent, state, risk=None):
-    """Union over the goals the others know (eq. 7); the agent's own choices are the true-goal part."""
-    from .paths import Family
-
-    goals = goals_known_to_others(agent)
-    fams = [family(ctx, agent, state, g, i, risk) for i, g in enumerate(goals)]
-    shared = Family.concat(fams)
-    true_idx = next(i for i, g in enumerate(goals) if np.allclose(g, agent.goal))
-    own = shared.take(np.flatnonzero(shared.goal_index == true_idx)) if shared.size else shared
-    return shared, own
 
 
 def _others_risk(ctx, first_slab: int, last_slab: int, gain: float) -> np.ndarray:
@@ -70,9 +59,15 @@ def land(ctx: Context, agent, state: AgentState, event):
                    start_time=start, v_max=v_max, v_min=min(agent.v_min, v_max))
 
 
-def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None, order=None) -> PlanResult:
+def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None, order=None,
+         engine=None) -> PlanResult:
+    """Plan every agent (module docstring); ``engine`` (``engine.Local()`` by default, or a
+    ``RayEngine``) computes the families, the planner does the rest in this process."""
     if options.yield_to not in ("priority", "all"):
         raise ValueError(f"yield_to must be 'priority' or 'all', not {options.yield_to!r}")
+    if options.round_update not in ("sequential", "simultaneous"):
+        raise ValueError(f"round_update must be 'sequential' or 'simultaneous', not {options.round_update!r}")
+    engine = engine or Local()
     ctx = Context.build(scenario, options)
     by_priority = options.yield_to == "priority"
     rank = {a.id: r for r, a in enumerate(priority_order(scenario, order))}
@@ -108,37 +103,70 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         # the near future whose prediction sets steer the fields: commit window and the next one
         look = options.risk_lookahead or max(2 * (interval or horizon), 0.25 * horizon)
         risk_end_slab = min(ctx.slabs.index(t_u + look - 1e-9) + 1, ctx.slabs.count)
-        # Families in rounds, in the shared agent order (Gauss-Seidel): round 0 from the map alone;
-        # in later rounds each agent's field is steered by the others' current prediction sets
-        # (count minus its own), and its new set replaces its old one in the count at once.
-        # Everything is a function of shared information, so every agent can repeat it.
+        # Families in rounds: round 0 from the map alone; in later rounds each agent's field is
+        # steered by the others' prediction sets (the count minus its own). "sequential" rounds
+        # (Gauss-Seidel, in the shared agent order) see the sets as they are replaced; in
+        # "simultaneous" rounds (Jacobi) every field sees the previous round's, so a round's fields
+        # are independent and the engine may run them in parallel. Everything is a function of
+        # shared information, so every agent can repeat it.
         shared, own = {}, {}
-        for a in active:
-            say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round 1: field {a.id}")
-            shared[a.id], own[a.id] = _shared_family(ctx, a, states[a.id])
+        head = f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round"
+        tasks = [FamilyTask(a, states[a.id]) for a in active]
+        for a, (sh, ow) in zip(active, engine.families(ctx, tasks, lambda aid: say(f"{head} 1: field {aid}"))):
+            shared[a.id], own[a.id] = sh, ow
         with ctx.timer.phase("aggregation"):
             ctx.occupancy.reset()
             for a in active:
                 mark(ctx, a, states[a.id], shared[a.id])
                 ctx.occupancy.add_scratch(+1)
             ctx.occupancy.clear_scratch()
+
+        def risk_of(a):  # the others' sets: the count without a's own, which stays in it
+            mark(ctx, a, states[a.id], shared[a.id])
+            ctx.occupancy.add_scratch(-1)
+            risk = _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
+            ctx.occupancy.add_scratch(+1)
+            ctx.occupancy.clear_scratch()
+            return risk
+
+        def replace_set(a, new_shared, new_own):
+            if not new_own.size:
+                return  # no candidate under this steering: keep the previous family
+            mark(ctx, a, states[a.id], shared[a.id])
+            ctx.occupancy.add_scratch(-1)
+            shared[a.id], own[a.id] = new_shared, new_own
+            mark(ctx, a, states[a.id], shared[a.id])
+            ctx.occupancy.add_scratch(+1)
+            ctx.occupancy.clear_scratch()
+
+        flying = [a for a in active if not states[a.id].arrived]
         for r in range(1, max(1, options.rounds)):
-            for a in active:
-                if states[a.id].arrived:
-                    continue
-                say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round {r + 1}: field {a.id}")
+            if options.round_update == "simultaneous":
+                new = {}
+                for lo in range(0, len(flying), engine.batch):
+                    chunk = flying[lo:lo + engine.batch]
+                    with ctx.timer.phase("aggregation"):
+                        tasks = [FamilyTask(a, states[a.id], risk_of(a)) for a in chunk]
+                    new.update(zip((a.id for a in chunk),
+                                   engine.families(ctx, tasks, lambda aid: say(f"{head} {r + 1}: field {aid}"))))
                 with ctx.timer.phase("aggregation"):
-                    mark(ctx, a, states[a.id], shared[a.id])
-                    ctx.occupancy.add_scratch(-1)
-                    ctx.occupancy.clear_scratch()
-                    risk = _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
-                new_shared, new_own = _shared_family(ctx, a, states[a.id], risk)
-                if new_own.size:
-                    shared[a.id], own[a.id] = new_shared, new_own
-                with ctx.timer.phase("aggregation"):
-                    mark(ctx, a, states[a.id], shared[a.id])
-                    ctx.occupancy.add_scratch(+1)
-                    ctx.occupancy.clear_scratch()
+                    for a in flying:
+                        replace_set(a, *new[a.id])
+            else:
+                for a in flying:
+                    say(f"{head} {r + 1}: field {a.id}")
+                    with ctx.timer.phase("aggregation"):
+                        mark(ctx, a, states[a.id], shared[a.id])
+                        ctx.occupancy.add_scratch(-1)
+                        ctx.occupancy.clear_scratch()
+                        risk = _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
+                    new_shared, new_own = shared_family(ctx, a, states[a.id], risk)
+                    if new_own.size:
+                        shared[a.id], own[a.id] = new_shared, new_own
+                    with ctx.timer.phase("aggregation"):
+                        mark(ctx, a, states[a.id], shared[a.id])
+                        ctx.occupancy.add_scratch(+1)
+                        ctx.occupancy.clear_scratch()
         for a in active:
             mark(ctx, a, states[a.id], shared[a.id])
             record_prediction(ctx, a)

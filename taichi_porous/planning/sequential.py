@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from ..errors import InputError
 from ..scenario import Scenario
+from ..engine import FamilyTask, Local
 from .result import PlanResult, assemble
-from .single import (AgentState, Context, PlannerOptions, choose, family, forbidden_for, mark_choice,
+from .single import (AgentState, Context, PlannerOptions, choose, forbidden_for, mark_choice,
                      record_prediction)
 
 
@@ -26,17 +27,21 @@ def priority_order(scenario: Scenario, order=None) -> list:
     return [a for _, a in indexed]
 
 
-def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None, order=None) -> PlanResult:
+def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None, order=None,
+         engine=None) -> PlanResult:
+    """Plan agents one by one in priority order; ``engine`` computes the (map-only) families."""
     ctx = Context.build(scenario, options, "sequential")
     say = progress or (lambda msg: None)
     states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in scenario.agents}
     pieces = {a.id: [] for a in scenario.agents}
     failures = []
+    ordered = priority_order(scenario, order)
+    tasks = [FamilyTask(a, states[a.id], own_only=True) for a in ordered]
+    families = (engine or Local()).families(ctx, tasks, lambda aid: say(f"sequential: field {aid}"))
     ctx.occupancy.reset()
-    for rank, a in enumerate(priority_order(scenario, order)):
+    for rank, (a, (fam, _)) in enumerate(zip(ordered, families)):
         say(f"sequential {rank + 1}/{len(scenario.agents)}: {a.id}")
         st = states[a.id]
-        fam = family(ctx, a, st, a.goal)
         ctx.occupancy.clear_scratch()
         with ctx.timer.phase("prediction_sets"):
             forbidden = forbidden_for(ctx, fam)

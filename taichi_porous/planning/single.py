@@ -28,6 +28,10 @@ class PlannerOptions:
     slab_count: int | None = None  # target number of time slabs over the horizon (None: prediction.slab_target)
     update_interval: float | None = None  # s; None: one prediction-set computation at t = 0
     rounds: int = 3  # family rounds: from round 2 on, each field is steered by the others' current sets
+    # "sequential": a round's fields see the sets already replaced in it (Gauss-Seidel, in agent
+    # order); "simultaneous": every field of a round sees the previous round's (Jacobi: independent,
+    # so an engine runs them in parallel)
+    round_update: str = "sequential"
     risk_gain: float = 3.0
     risk_lookahead: float | None = None  # s of others' prediction sets that steer a field (default: 2 updates or a quarter of the horizon)
     inspect: bool = False  # collect fields, streamlines and prediction sets for the viewer
@@ -166,6 +170,17 @@ def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int 
                            slope_max=slope_max, max_length=max_length, slack=o.family_slack,
                            max_candidates=o.max_candidates, heading=state.heading, goal_index=goal_index)
     return fam
+
+
+def shared_family(ctx: Context, agent: Agent, state: AgentState, risk=None):
+    """(shared, own): the family over every goal the others know (paper eq. 7, their union) and its
+    true-goal part, from which the agent itself chooses."""
+    goals = goals_known_to_others(agent)
+    fams = [family(ctx, agent, state, g, i, risk) for i, g in enumerate(goals)]
+    shared = Family.concat(fams)
+    true_idx = next(i for i, g in enumerate(goals) if np.allclose(g, agent.goal))
+    own = shared.take(np.flatnonzero(shared.goal_index == true_idx)) if shared.size else shared
+    return shared, own
 
 
 def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
