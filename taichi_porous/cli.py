@@ -406,14 +406,16 @@ def bench_trace(seeds, as_json, arch):
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=None)
 @click.option("--engines", default="local", show_default=True,
               help="Comma-separated: local, ray. With two, each N runs with both and the wall-time ratio is printed.")
+@click.option("--repeats", type=click.IntRange(1, 10), default=1, show_default=True,
+              help="Plans per process; the last is reported, the first's wall time apart (first calls of Taichi).")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_plan(agents, seed, update_interval, engines, as_json, arch):
+def bench_plan(agents, seed, update_interval, engines, repeats, as_json, arch):
     """Decentralized planning on a random 128x128x32 city: time per phase and peak memory per N."""
     from .bench import plan as bench_plan_mod
 
-    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, engines=_engines(engines)),
-                     as_json)
+    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, engines=_engines(engines),
+                                        repeats=repeats), as_json)
 
 
 @bench.command(name="scale")
@@ -449,11 +451,13 @@ def _print_plan_rows(r: dict, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(r))
         return
-    click.echo(f"{'agents':>7} {'engine':>6} {'status':>10} {'arrived':>8} {'wall s':>8} {'peak MB':>8}  phases (s)")
+    click.echo(f"{'agents':>7} {'engine':>6} {'status':>10} {'arrived':>8} {'wall s':>8} {'first s':>8} "
+               f"{'peak MB':>8}  phases (s)")
     for row in r["rows"]:
         ph = ", ".join(f"{k} {v:.2f}" for k, v in row["phases"].items())
+        first = f"{row['first_wall_seconds']:>8.2f}" if "first_wall_seconds" in row else f"{'-':>8}"
         click.echo(f"{row['agents']:>7} {row['engine']:>6} {row['status']:>10} {row['arrived']:>8} "
-                   f"{row['wall_seconds']:>8.2f} {row['peak_rss_mb']:>8.0f}  {ph}")
+                   f"{row['wall_seconds']:>8.2f} {first} {row['peak_rss_mb']:>8.0f}  {ph}")
     if "growth_exponent" in r:
         click.echo(f"growth exponent of wall time in N: {r['growth_exponent']:.2f}")
     for name, by_n in r.get("wall_ratio", {}).items():

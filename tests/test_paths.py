@@ -82,3 +82,43 @@ def test_turn_onto_leaves_on_heading_and_respects_radius():
     assert good.any()
     chk = np.concatenate([sm[:, :1] - h * 0.02, sm], axis=1)
     assert np.all(paths.turn_curvature(chk)[good] <= 2.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.1, 0.6))
+def test_limit_climb_bounds_slope_holds_reachable_ends_and_only_raises_inside_the_cone(seed, slope_max):
+    rng = np.random.default_rng(seed)
+    p = int(rng.integers(20, 200))
+    xy = np.cumsum(rng.uniform(0.0, 2.0, (3, p, 2)), axis=1)  # some segments almost vertical
+    z = np.cumsum(rng.normal(0, 3.0, (3, p)), axis=1)
+    v = np.concatenate([xy, z[..., None]], axis=-1)
+    h = np.concatenate([np.zeros((3, 1)), np.cumsum(np.linalg.norm(np.diff(xy, axis=1), axis=-1), axis=1)], axis=1)
+    lip = slope_max / np.sqrt(1 - slope_max**2)
+    reachable = np.abs(z[:, -1] - z[:, 0]) <= 0.98 * lip * h[:, -1]
+    out = paths.limit_climb(v, slope_max)
+    assert np.array_equal(out[..., :2], v[..., :2])
+    r = reachable
+    assert np.all(paths.slope(out[r]) <= slope_max * (1 + 1e-9))
+    assert np.allclose(out[r][:, [0, -1], 2], v[r][:, [0, -1], 2])
+    # inside the cone the ends allow, a point is only ever raised
+    lower = np.maximum(z[:, :1] - 0.98 * lip * h, z[:, -1:] - 0.98 * lip * (h[:, -1:] - h))
+    upper = np.minimum(z[:, :1] + 0.98 * lip * h, z[:, -1:] + 0.98 * lip * (h[:, -1:] - h))
+    inside = (z >= lower) & (z <= upper) & r[:, None]
+    assert np.all(out[..., 2][inside] >= z[inside] - 1e-9)
+    # a profile already within the bound is left as it is
+    gentle = v.copy()
+    gentle[..., 2] = 0.5 * lip * h
+    assert np.allclose(paths.limit_climb(gentle, slope_max), gentle)
+
+
+def test_smoothing_flattens_a_dive_onto_the_goal():
+    # level flight, then a drop of 60 m in the last 20 m of 300 m: no Gaussian with the ends held
+    # flattens it (the odd reflection at the goal continues the dive), the climb bound does (a
+    # slope of 0.25 allows 75 m over this distance)
+    x = np.linspace(0, 300, 121)
+    z = np.where(x < 280, 100.0, 100.0 - 60.0 * (x - 280) / 20)
+    v = np.stack([x, 0 * x, z], axis=-1)[None]
+    out, ok = paths.smooth(v, curvature_max=0.04, slope_max=0.25)
+    assert ok.all()
+    assert paths.slope(out).max() <= 0.25 and paths.turn_curvature(out).max() <= 0.04
+    assert np.allclose(out[0, [0, -1]], v[0, [0, -1]])

@@ -18,7 +18,7 @@ PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0)}
 SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers": 48}
 
 
-def _one(agents: int, seed: int, update_interval, arch, city, engine_name, out) -> None:
+def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, out) -> None:
     from .. import runtime, scenario
     from ..cli import _planner_options, run_plan
     from ..engine import engine_for
@@ -33,9 +33,12 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, out) 
         if engine_name != "local":
             engine.start()  # Ray and its workers, timed apart from planning
             row["engine_start_seconds"] = time.perf_counter() - t0
+        walls = []
+        for _ in range(repeats):  # the first pays Taichi's first calls (compile or cache load), here and in workers
             t0 = time.perf_counter()
-        plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1), None,
-                                   engine=engine)
+            plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1), None,
+                                       engine=engine)
+            walls.append(time.perf_counter() - t0)
     except Exception as exc:  # reported as a row: the other N still run
         out.put({**row, "status": "error", "arrived": 0, "verified": False,
                  "wall_seconds": time.perf_counter() - t0, "phases": {}, "peak_rss_mb": peak_rss_bytes() / 2**20,
@@ -43,18 +46,21 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, out) 
         return
     finally:
         engine.close()
-    wall = time.perf_counter() - t0
     phases = dict(plan.metrics.get("phases", {}))
-    phases["verification"] = wall - plan.metrics["wall_seconds"]
+    phases["verification"] = walls[-1] - plan.metrics["wall_seconds"]
+    if repeats > 1:
+        row["first_wall_seconds"] = walls[0]
     out.put({**row, "status": plan.status,
              "arrived": sum(a.arrived_at is not None for a in plan.agents),
-             "verified": report.ok, "wall_seconds": wall, "phases": phases,
+             "verified": report.ok, "wall_seconds": walls[-1], "phases": phases,
              "peak_rss_mb": peak_rss_bytes() / 2**20,  # this process only (not Ray's workers)
              "failures": [f["reason"] for f in plan.failures][:3]})
 
 
-def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None, engines=("local",)) -> dict:
-    """One row per (N, engine), each in a fresh spawned process; with two engines, the ratio of
+def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None, engines=("local",),
+        repeats: int = 1) -> dict:
+    """One row per (N, engine), each in a fresh spawned process that plans ``repeats`` times and
+    reports the last (with ``first_wall_seconds`` when repeats > 1); with two engines, the ratio of
     each N's wall time to the first engine's."""
     city = dict(PLAN_CITY if city is None else city)
     ctx = mp.get_context("spawn")
@@ -62,7 +68,7 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
     for n in agents:
         for name in engines:
             q = ctx.Queue()
-            p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, name, q))
+            p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, name, repeats, q))
             p.start()
             while True:  # a child that dies (killed, out of memory) must not leave us waiting
                 try:
@@ -73,7 +79,7 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
                         raise RuntimeError(f"bench process for {n} agents died (exit code {p.exitcode})") from None
             p.join()
     out = {"grid": list(city["cells"]), "size_m": list(city["size"]), "update_interval": update_interval,
-           "rows": rows}
+           "repeats": repeats, "rows": rows}
     base = [r for r in rows if r["engine"] == engines[0]]
     if len(base) >= 2:
         import numpy as np

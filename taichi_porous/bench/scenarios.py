@@ -23,10 +23,12 @@ def random_city(agents: int, seed: int = 0, cells=(128, 128, 32), size=(1000.0, 
         half = rng.uniform(0.02, 0.05, 2) * np.array([sx, sy])
         boxes.append({"kind": "box", "min": [*(c - half), 0.0], "max": [*(c + half), float(rng.uniform(0.3, 0.9) * sz)]})
     clearance = 5.0
+    # the planner's solid is the clearance rounded out to whole cells: keep a cell more away
+    margin = clearance + separation + max(sx / cells[0], sy / cells[1], sz / cells[2])
 
     def free(p):
         for b in boxes:
-            if all(b["min"][a] - clearance - separation <= p[a] <= b["max"][a] + clearance + separation for a in range(3)):
+            if all(b["min"][a] - margin <= p[a] <= b["max"][a] + margin for a in range(3)):
                 return False
         return True
 

@@ -95,8 +95,9 @@ def _bandwidth(solver: poisson.PoissonSolver, repeats: int) -> dict:
             "sweep_seconds": sweep, "bytes_per_sweep": nbytes}
 
 
-def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0) -> dict:
-    """Benchmark on n^3 cells; returns the figures described in the module docstring."""
+def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0, baselines: bool = True) -> dict:
+    """Benchmark on n^3 cells; returns the figures described in the module docstring (without
+    scipy CG, pyamg and the bandwidth unless ``baselines``)."""
     info = runtime.ensure()
     grid, kappa, dirichlet = reference.obstacle_problem(n)
     solver = poisson.solver_for(grid)
@@ -110,10 +111,11 @@ def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0) -> dict:
     system = reference.assemble_dirichlet(grid, kappa, dirichlet)
     ours = {"solver": "mgpcg", "seconds": seconds, "compile_seconds": max(first_seconds - seconds, 0.0),
             "iterations": last.iterations, "relres": system.relres(last.u), "relres_solver": last.relres}
-    bandwidth = _bandwidth(solver, repeats)
-    return {"n": n, "cells": grid.cells, "arch": info.arch, "threads": info.threads, "precision": info.precision,
-            "ours": ours, "scipy_cg": _scipy_cg(system, cg_seconds), "pyamg": _pyamg(system),
-            "bandwidth": bandwidth}
+    out = {"n": n, "cells": grid.cells, "arch": info.arch, "threads": info.threads, "precision": info.precision,
+           "ours": ours}
+    if baselines:
+        out.update(scipy_cg=_scipy_cg(system, cg_seconds), pyamg=_pyamg(system), bandwidth=_bandwidth(solver, repeats))
+    return out
 
 
 def main(argv=None) -> None:

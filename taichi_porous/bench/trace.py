@@ -102,6 +102,9 @@ def run(seeds: int = 4096, runs: int = 5, baseline_seeds: int = 16) -> dict:
     cpu = float(np.median([c for _, c in timed]))
     total = int(lines.steps.sum())
     reached = np.flatnonzero(lines.reached)
+    if baseline_seeds == 0:  # our figures only (benchmarks/gpu.py)
+        return {"seeds": int(seeds), "steps": total, "steps_per_second": total / median,
+                "compile_seconds": max(first - median, 0.0), "trace_seconds": median, "solve_seconds": solve_seconds}
     pick = reached[np.linspace(0, len(reached) - 1, min(baseline_seeds, len(reached))).astype(int)]
     c0 = time.process_time()
     b_steps, b_seconds = _baseline(tracer, velocity, pts[pick], np.asarray(GOAL), r, step, max_length)

@@ -121,6 +121,28 @@ def slope(v: np.ndarray) -> np.ndarray:
     return np.abs(d[..., 2]) / np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
 
 
+def limit_climb(v: np.ndarray, slope_max: float) -> np.ndarray:
+    """(C, P, 3) paths with the height profile z(h) over the horizontal arc length h replaced by
+    the least function above it (clipped to the cone the endpoints allow) whose slope is at most
+    ``slope_max`` (|dz| / segment length, with 2 % to spare): the sup-convolution with L|h|, by
+    two running maxima. The ends are held wherever their height difference is reachable at that
+    slope; x and y are kept, so the result has kinks where the profile joins the envelope (smooth
+    it again). Raising rather than lowering keeps a path that climbs over a roof above it."""
+    lipschitz = 0.98 * slope_max / np.sqrt(max(1.0 - slope_max**2, 1e-12))  # dz/dh of that slope
+    dh = np.linalg.norm(np.diff(v[..., :2], axis=1), axis=-1)
+    h = np.concatenate([np.zeros((v.shape[0], 1)), np.cumsum(dh, axis=1)], axis=1)
+    z = v[..., 2]
+    zs, ze, total = z[:, :1], z[:, -1:], h[:, -1:]
+    lower = np.maximum(zs - lipschitz * h, ze - lipschitz * (total - h))
+    upper = np.minimum(zs + lipschitz * h, ze + lipschitz * (total - h))
+    zc = np.clip(z, lower, np.maximum(upper, lower))
+    ahead = np.maximum.accumulate(zc + lipschitz * h, axis=1) - lipschitz * h
+    behind = np.maximum.accumulate((zc - lipschitz * h)[:, ::-1], axis=1)[:, ::-1] + lipschitz * h
+    out = v.copy()
+    out[..., 2] = np.maximum(ahead, behind)
+    return out
+
+
 def _gaussian(v: np.ndarray, sigma_vertices: float, heading) -> np.ndarray:
     """Gaussian-filter (C, P, 3) paths along the vertex axis with the endpoints held.
 
@@ -224,9 +246,20 @@ def smooth(v: np.ndarray, curvature_max: float, slope_max: float | None, *, head
     for sigma in sigmas:
         if sigma * radius > 0.5 * ds * p and ok.any():
             break  # wider than half the path: nothing left to gain
-        out = _gaussian(v, max(sigma * radius / max(ds, 1e-12), 0.5), h)
+        width = max(sigma * radius / max(ds, 1e-12), 0.5)
+        out = _gaussian(v, width, h)
         for _ in range(2):
             out = resample(out, p)
+        if slope_max is not None:
+            # a dive the filter cannot flatten with the ends held (typically onto the goal): bound
+            # the height profile's slope, then round the kinks that leaves (a Gaussian of unit
+            # mass keeps the profile's slope bound)
+            steep = ~ok & (slope(out).max(axis=1) > 0.99 * slope_max)
+            if steep.any():
+                fixed = _gaussian(limit_climb(out[steep], slope_max), width, h)
+                for _ in range(2):
+                    fixed = resample(fixed, p)
+                out[steep] = fixed
         good = _within_limits(out, h, ds, curvature_max, slope_max)
         new = good & ~ok
         best[new] = out[new]
