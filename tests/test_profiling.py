@@ -95,3 +95,28 @@ def test_bench_scale_rows_and_growth_exponent():
         assert row["peak_rss_mb"] > 50 and row["phases"]["fields"] > 0
         assert row["verified"] == (row["status"] == "solved")
     assert np.isfinite(r["growth_exponent"])
+
+
+def test_bench_plan_engines_and_repeats_report_ratio_and_first_call():
+    """Two engines on one small city: a row per (N, engine), the wall ratio, and with repeats the
+    first plan's wall time apart; the same scenario gives the same outcome on both engines."""
+    pytest.importorskip("ray")
+    from taichi_porous.bench import plan as bench_plan
+
+    city = dict(bench_plan.SCALE_CITY, cells=(32, 32, 8))
+    r = bench_plan.run([3], seed=2, update_interval=30.0, city=city, engines=("local", "ray"), repeats=2)
+    local, remote = r["rows"]
+    assert (local["engine"], remote["engine"]) == ("local", "ray") and remote["engine_start_seconds"] > 0
+    assert (local["status"], local["arrived"]) == (remote["status"], remote["arrived"])
+    assert all(row["first_wall_seconds"] > 0 for row in r["rows"])
+    assert r["wall_ratio"]["ray/local"]["3"] == pytest.approx(remote["wall_seconds"] / local["wall_seconds"])
+
+
+def test_gpu_script_reports_each_arch_and_an_unavailable_one_as_a_row():
+    from taichi_porous.bench import gpu
+
+    r = gpu.run(arches=("cpu", "no-such-arch"), n=16, seeds=64, agents=0)
+    cpu, bad = r["rows"]
+    assert cpu["solve_iterations"] > 0 and cpu["trace_steps_per_second"] > 0 and cpu["solve_seconds"] > 0
+    assert "error" in bad and "no-such-arch" in bad["error"]
+    assert "MGPCG 16^3 s" in gpu._table(r)

@@ -1,6 +1,6 @@
 """``taichi-porous bench plan``: a random 3D city (128 x 128 x 32 cells over 1 km, towers), N
-agents, decentralized planning; ``bench scale``: the same on 128 x 128 x 16 cells over 2 km (room
-for 1000 starts 30 m apart) with information updates. Wall time per phase and peak memory, each N
+agents departing over the first minute, decentralized planning; ``bench scale``: the same on
+128 x 128 x 16 cells over 2 km, departures over two minutes, with information updates. Wall time per phase and peak memory, each N
 in a fresh spawned process (so peaks do not mix and Taichi is initialised once per process), and
 the growth exponent of wall time in N (least squares in log-log)."""
 from __future__ import annotations
@@ -14,8 +14,13 @@ import time
 from ..resources import peak_rss_bytes
 
 
-PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0)}
-SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers": 48}
+# Departures spread over a window, starts closer than 80 m at least 10 s apart, and a UAV leaves
+# the airspace on arrival (it lands at its vertiport): at t = 0 no agent starts inside the slab-0
+# prediction set of another (v_max x slab + radius, ~50 m here), which no plan could avoid.
+_TRAFFIC = {"start_spacing": 80.0, "after_arrival": "remove"}
+PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0), "departure_window": 60.0, **_TRAFFIC}
+SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers": 48, "departure_window": 120.0,
+              **_TRAFFIC}
 
 
 def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, out) -> None:

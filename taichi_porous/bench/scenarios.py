@@ -6,12 +6,16 @@ import numpy as np
 
 def random_city(agents: int, seed: int = 0, cells=(128, 128, 32), size=(1000.0, 1000.0, 120.0),
                 towers: int = 24, v=(8.0, 15.0), omega: float = 0.6, separation: float = 10.0,
-                map_seed: int | None = None, pads: int = 0) -> dict:
+                map_seed: int | None = None, pads: int = 0, start_spacing: float | None = None,
+                departure_window: float = 0.0, after_arrival: str = "hold") -> dict:
     """A 3D city: ``towers`` box buildings and ``agents`` UAVs between random free points at 20-100 m.
 
     Deadlines leave 60-100 % slack over the straight flight at v_max. Deterministic in ``seed``;
     with ``map_seed`` the towers come from that seed alone (one city, many fleets), and with
-    ``pads`` > 0 so do that many vertiports, between which the agents fly.
+    ``pads`` > 0 so do that many vertiports, between which the agents fly. Departures are drawn
+    in [0, ``departure_window``] s; two starts closer than ``start_spacing`` (default 3 x
+    separation) depart at least ``start_spacing / v_min`` apart (the first is gone by then).
+    ValueError when the agents cannot be placed so.
     """
     if pads and (map_seed is None or pads < agents):
         raise ValueError(f"pads {pads}: expected a map_seed and at least as many pads as agents ({agents})")
@@ -45,20 +49,32 @@ def random_city(agents: int, seed: int = 0, cells=(128, 128, 32), size=(1000.0, 
     def draw():
         return pad_points[int(rng.integers(pads))] if pads else free_point(rng)
 
-    starts, out = [], []
+    spacing = 3 * separation if start_spacing is None else float(start_spacing)
+    gap = spacing / v[0]  # s for the earlier of two close starts to leave at v_min
+    starts, departures, out = [], [], []
+    tries = 0
     while len(out) < agents:
+        tries += 1
+        if tries > 200 * agents + 10_000:
+            raise ValueError(f"cannot place {agents} agents {spacing:g} m apart within a departure window of "
+                             f"{departure_window:g} s in this city")
         s, g = draw(), draw()
+        t0 = float(np.round(rng.uniform(0.0, departure_window) * 2) / 2) if departure_window > 0 else 0.0
         if np.linalg.norm(np.subtract(s, g)) < 0.3 * sx:
             continue
-        if any(np.linalg.norm(np.subtract(s, q)) < 3 * separation for q in starts):
+        if any(np.linalg.norm(np.subtract(s, q)) < spacing and abs(t0 - t) < gap for q, t in zip(starts, departures)):
             continue
         starts.append(s)
+        departures.append(t0)
         dist = float(np.linalg.norm(np.subtract(s, g)))
-        out.append({"id": f"u{len(out)}", "start": s, "goal": g, "v_min": v[0], "v_max": v[1],
-                    "omega_max": omega, "climb_max": 4.0,
-                    "arrival_time": float(np.ceil(dist / v[1] * rng.uniform(1.6, 2.0)))})
+        agent = {"id": f"u{len(out)}", "start": s, "goal": g, "v_min": v[0], "v_max": v[1],
+                 "omega_max": omega, "climb_max": 4.0,
+                 "arrival_time": t0 + float(np.ceil(dist / v[1] * rng.uniform(1.6, 2.0)))}
+        if t0 > 0:
+            agent["start_time"] = t0
+        out.append(agent)
     return {"version": 1, "name": f"random-city-{agents}-{seed}", "separation": separation,
-            "obstacle_clearance": clearance, "time_step": 0.5,
+            "obstacle_clearance": clearance, "time_step": 0.5, "after_arrival": after_arrival,
             "domain": {"min": [0.0, 0.0, 0.0], "max": [sx, sy, sz], "cells": list(cells)},
             "agents": out, "obstacles": boxes}
 
