@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from taichi_porous import cli, resources, scenario
+from taichi_porous import cli, resources, scenario, verify
 from taichi_porous.bench.scenarios import random_planar
 from taichi_porous.errors import InputError
 from taichi_porous.io import plan as plan_io
@@ -493,3 +493,41 @@ def test_cli_refuses_absurd_grid_exit_2(tmp_path):
     errors = error_lines(proc.stderr)
     assert len(errors) == 1 and "domain.cells" in errors[0] and "at most" in errors[0]
     assert not (tmp_path / "p.json").exists()
+
+
+def test_an_agent_without_a_plan_stays_grounded_and_the_others_fly(tmp_path):
+    """Decentralized: an agent on the ground that finds no plan does not take off; every agent
+    knows it (shared information), so the others are planned without it, and what they fly passes
+    the verifier's pairwise and obstacle checks. The plan is still infeasible (exit 3) and names it."""
+    walls = CASES["goal_walled_in"]["obstacles"]
+    doc = {**CASES["goal_walled_in"], "agents": [*CASES["goal_walled_in"]["agents"],
+                                                 agent("free", (-1.5, -1.2), (1.5, -1.2))]}
+    src = write_scenario(tmp_path, doc, "grounded.toml")
+    out = tmp_path / "grounded.json"
+    assert walls and invoke("plan", src, "--out", out, "--quiet").exit_code == 3
+    plan = assert_valid_plan(out, scenario.load(src))
+    by_id = {a["id"]: a for a in plan["agents"]}
+    assert [f["agent"] for f in plan["failures"]] == ["shut"]
+    assert all(p is None for p in by_id["shut"]["positions"])
+    assert by_id["free"]["arrived_at"] is not None
+    report = verify.verify(scenario.load(src), plan)
+    checks = {c.name: c for c in report.checks}
+    assert all(checks[n].ok for n in ("separation", "clearance", "speed_max", "speed_min", "turn_rate"))
+
+
+def test_an_agent_covered_at_the_start_stays_grounded_with_or_without_updates(tmp_path):
+    """The second agent starts 0.3 m behind the first, neither able to hover (v_min > 0): it lies
+    inside the first's prediction set at t = 0, so it cannot go. It stays on the ground (a later
+    take-off would leave its start_time) and the first flies, with or without updates."""
+    doc = planar([agent("first", (-1.5, 0.0), (1.5, 0.8)), agent("second", (-1.8, 0.0), (1.5, -0.8))])
+    src = write_scenario(tmp_path, doc, "queue.toml")
+    for extra in ([], ["--update-interval", "2"]):
+        out = tmp_path / f"queue{len(extra)}.json"
+        r = invoke("plan", src, "--out", out, "--quiet", *extra)
+        assert r.exit_code == 3, r.output
+        plan = json.loads(out.read_text())
+        assert [f["agent"] for f in plan["failures"]] == ["second"], plan["failures"]
+        assert "covered" in plan["failures"][0]["reason"] and "t=0" in plan["failures"][0]["reason"]
+        by_id = {a["id"]: a for a in plan["agents"]}
+        assert by_id["first"]["arrived_at"] is not None
+        assert all(p is None for p in by_id["second"]["positions"])

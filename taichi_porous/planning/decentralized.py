@@ -81,7 +81,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     epochs = sorted({round(t, 9) for t in regular + event_times})
     states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in agents}
     pieces: dict[str, list] = {a.id: [] for a in agents}
-    failures: list[dict] = []
+    failures: list[dict] = []  # agents in the air without a plan: planning stops at the first
+    grounded: dict[str, dict] = {}  # agent id -> why it never takes off
     say = progress or (lambda msg: None)
 
     for e, t_u in enumerate(epochs):
@@ -95,7 +96,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 else:
                     agents[k] = landed
                     states[ev.agent].arrived = False
-        active = [a for a in agents if not (states[a.id].arrived and scenario.after_arrival == "remove")]
+        active = [a for a in agents if not (states[a.id].arrived and scenario.after_arrival == "remove")
+                  and a.id not in grounded]
         for s in states.values():
             s.time = t_u
         commit_end_slab = ctx.slabs.index(t_end - 1e-9) + 1
@@ -173,7 +175,12 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         ctx.occupancy.clear_scratch()
         # by priority, an agent whose set is covered by higher ones moves to the top and the epoch's
         # choices are made again (a deterministic function of shared information, like the rest)
-        for _ in range(_REORDERS + 1 if by_priority else 1):
+        # When no order helps, one last pass places the agents below the blocked one without it:
+        # an agent still on the ground that has no plan stays there for good (not in the airspace;
+        # every agent knows it, by the same function of shared information; a later take-off
+        # would leave its start_time). One in the air cannot stop: then planning stops.
+        give_up = False
+        for attempt in range(_REORDERS + 2 if by_priority else 1):
             choices, epoch_failures = {}, []
             if by_priority:
                 # an agent holding at its goal cannot give way: it ranks above every flying one
@@ -205,7 +212,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         if by_priority:
                             reason = reason.replace("covered by the others'", "covered by the higher-priority agents'")
                         epoch_failures.append({"agent": a.id, "time": round(t_u, 6), "reason": reason})
-                        if by_priority:
+                        if by_priority and (st.airborne or not give_up):
                             break
                         continue
                     choices[a.id] = choice
@@ -214,14 +221,21 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         mark(ctx, a, st, shared[a.id])
                         ctx.occupancy.add_scratch(+1)
                         ctx.occupancy.clear_scratch()
-            if not epoch_failures or not by_priority:
+            if not epoch_failures or not by_priority or give_up:
                 break
             blocked = epoch_failures[0]["agent"]
             flying = [a.id for a in active if not states[a.id].arrived]
-            if own[blocked].size == 0 or flying[0] == blocked:
-                break  # its own set is empty, or nobody flying ranks above it: no order helps
+            if own[blocked].size == 0 or flying[0] == blocked or attempt == _REORDERS:
+                # its own set is empty, nobody flying ranks above it, or the reorders are spent
+                if states[blocked].airborne:
+                    break
+                give_up = True
+                continue
             rank[blocked] = min(rank.values()) - 1
-        failures.extend(epoch_failures)
+        for f in epoch_failures:
+            if not states[f["agent"]].airborne:
+                grounded[f["agent"]] = f
+        failures.extend(f for f in epoch_failures if states[f["agent"]].airborne)
         if failures:
             break
         for a in active:
@@ -240,9 +254,10 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             else:
                 st.position = c.positions(np.array([t_end]))[0]
                 st.heading = c.heading_at(t_end)
-        if all(states[a.id].arrived for a in agents):
+        if all(states[a.id].arrived or a.id in grounded for a in agents):
             break
 
+    failures.extend(grounded.values())
     unfinished = [a.id for a in agents if not states[a.id].arrived and not any(f["agent"] == a.id for f in failures)]
     stopped = sorted({f["agent"] for f in failures})
     for aid in unfinished:
