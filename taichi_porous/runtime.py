@@ -44,6 +44,25 @@ def _cuda_present() -> bool:
         return False
 
 
+def _plain_debug_info() -> None:
+    """Taichi 1.7 formats a wrapped source excerpt (``textwrap``) for every AST node of every
+    kernel it builds, for error messages: half of the Python-side build that each process pays
+    before the offline cache is even consulted (2.8 of 5.3 s for the Darcy solver's kernels).
+    Keep the file, line and function of each node, without the excerpt."""
+    try:
+        from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
+    except ImportError:  # another Taichi layout: leave it as it is
+        return
+    if getattr(ASTTransformerContext.get_pos_info, "plain", False):
+        return
+
+    def get_pos_info(self, node):
+        return f'File "{self.file}", line {node.lineno + self.lineno_offset}, in {self.func.func.__name__}:\n'
+
+    get_pos_info.plain = True
+    ASTTransformerContext.get_pos_info = get_pos_info
+
+
 def init(arch: str | None = None, precision: str | None = None, threads: int | None = None) -> RuntimeInfo:
     """Initialise Taichi once; later calls return the first choice (and refuse a conflicting one)."""
     global _info, _thread
@@ -74,6 +93,7 @@ def init(arch: str | None = None, precision: str | None = None, threads: int | N
         kwargs["offline_cache_max_size_of_files"] = 1 << 30
     if threads:
         kwargs["cpu_max_num_threads"] = int(threads)
+    _plain_debug_info()
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(sys.stderr):  # ti.init prints its arch to stdout
         ti.init(**kwargs)
