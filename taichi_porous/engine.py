@@ -132,6 +132,7 @@ class RayEngine:
         from . import runtime
 
         if not ray.is_initialized():
+            _reachable_or_fail(self.address)
             try:
                 if self.address is None:
                     ray.init(num_cpus=self.num_cpus, include_dashboard=False, log_to_driver=False)
@@ -215,9 +216,28 @@ class RayEngine:
             self._started_ray = False
 
 
+def _reachable_or_fail(address: str | None, seconds: float = 5.0) -> None:
+    """InputError unless a ``host:port`` or ``ray://host:port`` address accepts a TCP connection
+    within ``seconds`` (Ray itself retries an absent head for minutes); None and "auto" pass."""
+    import socket
+
+    if address is None or address == "auto":
+        return
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=seconds).close()
+    except (OSError, ValueError) as exc:
+        from .errors import InputError
+
+        raise InputError("<command line>", "--address", address,
+                         f"a reachable Ray head, host:port or ray://host:port ({type(exc).__name__}: {exc})") from None
+
+
 def engine_for(name: str, address: str | None = None, workers: int | None = None, threads_per_worker: int = 1,
                num_cpus: int | None = None):
-    """``Local()`` or ``RayEngine(...)``; ValueError for another name, ImportError without Ray."""
+    """``Local()`` or ``RayEngine(...)``; ValueError for another name, ImportError without Ray,
+    InputError for an address that does not answer."""
     if name == "local":
         return Local()
     if name != "ray":
@@ -226,5 +246,6 @@ def engine_for(name: str, address: str | None = None, workers: int | None = None
 
     if find_spec("ray") is None:  # fail here, before any planning
         raise ImportError('the ray engine needs Ray: pip install "taichi-porous[ray]"')
+    _reachable_or_fail(address)  # before any planning
 
     return RayEngine(address, workers, threads_per_worker, num_cpus)

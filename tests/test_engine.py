@@ -73,3 +73,8 @@ def test_engine_options_are_checked_before_planning(scenarios_dir, tmp_path):
         assert r.exit_code == 2, r.output
         assert key in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "p.json").exists()
+    # an absent head is refused at once (Ray itself retries for minutes)
+    for address in ("127.0.0.1:1", "ray://127.0.0.1:1", "no-port"):
+        r = CliRunner().invoke(cli.main, ["plan", path, "--out", out, "--quiet", "--engine", "ray", "--address", address])
+        assert r.exit_code == 2 and "--address" in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    assert not (tmp_path / "p.json").exists()
