@@ -145,10 +145,16 @@ class RayEngine:
                                  f"a reachable Ray cluster ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
             self._started_ray = True
         info = runtime.ensure()
-        arch = "cuda" if info.arch == "cuda" else "cpu"
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-        n = self.workers or max(1, cpus // self.threads)
-        actor = ray.remote(num_cpus=self.threads)(_Worker)
+        resources = ray.cluster_resources()
+        cpus, gpus = float(resources.get("CPU", 1)), float(resources.get("GPU", 0))
+        n = self.workers or max(1, int(cpus // self.threads))
+        # more actors than the cluster's CPUs share them (an actor that asks for more than is
+        # free is never scheduled); on CUDA they share the cluster's GPUs, without one they run on CPU
+        want = {"num_cpus": min(float(self.threads), cpus / n)}
+        arch = "cpu"
+        if info.arch == "cuda" and gpus > 0:
+            arch, want["num_gpus"] = "cuda", gpus / n
+        actor = ray.remote(**want)(_Worker)
         self.actors = [actor.remote(arch, info.precision, self.threads) for _ in range(n)]
         self.pool = ActorPool(self.actors)
         if ctx is not None:
