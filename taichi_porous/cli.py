@@ -257,7 +257,8 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     try:
         p, report, inspection = run_plan(s, method, options, progress, order, engine)
     finally:
-        engine.close()
+        if engine is not None:
+            engine.close()
     if progress:
         progress.done()
     plan_io.write(p, out)
@@ -270,14 +271,15 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
 
 
 def _engine(name, address, workers, method):
-    """The engine of ``plan --engine``; exit 2 for Ray without Ray installed or with ``milp``."""
+    """The engine of ``plan --engine``: None for local (each planner's in-process default; the MILP
+    has none); exit 2 for Ray without Ray installed or with ``milp``."""
     from . import engine
 
     if name == "local":
         if address or workers:
             raise InputError("<command line>", "--address" if address else "--workers", address or workers,
                              "--engine ray")
-        return engine.Local()
+        return None
     if method == "milp":
         raise InputError("<command line>", "--engine", name, "local with --method milp (one MILP, no per-agent work)")
     try:

@@ -1,5 +1,6 @@
 """Engines change where families are computed, not the plan: Ray workers (a local instance of 2
 CPUs, each worker its own Taichi runtime) against this process, on a 3D scenario with obstacles."""
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -62,6 +63,15 @@ def test_simultaneous_round_fields_do_not_depend_on_the_order_within_a_round(cit
             return super().families(ctx, tasks[::-1], progress)[::-1]
 
     _same_plan(decentralized.plan(city, options).plan, decentralized.plan(city, options, engine=Reversed()).plan)
+
+
+def test_default_engine_leaves_the_milp_alone(scenarios_dir, tmp_path):
+    # the MILP has no per-agent work and takes no engine: the default (local) must not pass one
+    out = tmp_path / "milp.json"
+    r = CliRunner().invoke(cli.main, ["plan", str(scenarios_dir / "paper-fig6.toml"), "--method", "milp",
+                                      "--out", str(out), "--quiet"])
+    assert r.exit_code == 0, (r.output, repr(r.exception))
+    assert "engine" not in json.loads(out.read_text())["metrics"]
 
 
 def test_engine_options_are_checked_before_planning(scenarios_dir, tmp_path):
