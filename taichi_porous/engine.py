@@ -117,6 +117,7 @@ class RayEngine:
 
     def __init__(self, address: str | None = None, workers: int | None = None, threads_per_worker: int = 1,
                  num_cpus: int | None = None):
+        _reachable_or_fail(address)  # before any planning: Ray itself retries an absent head for minutes
         self.address, self.workers, self.threads = address, workers, int(threads_per_worker)
         self.num_cpus = num_cpus
         self.pool, self.actors = None, []
@@ -132,7 +133,6 @@ class RayEngine:
         from . import runtime
 
         if not ray.is_initialized():
-            _reachable_or_fail(self.address)
             try:
                 if self.address is None:
                     ray.init(num_cpus=self.num_cpus, include_dashboard=False, log_to_driver=False)
@@ -252,6 +252,4 @@ def engine_for(name: str, address: str | None = None, workers: int | None = None
 
     if find_spec("ray") is None:  # fail here, before any planning
         raise ImportError('the ray engine needs Ray: pip install "taichi-porous[ray]"')
-    _reachable_or_fail(address)  # before any planning
-
     return RayEngine(address, workers, threads_per_worker, num_cpus)

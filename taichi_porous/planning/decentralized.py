@@ -123,52 +123,51 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 ctx.occupancy.add_scratch(+1)
             ctx.occupancy.clear_scratch()
 
-        def risk_of(a):  # the others' sets: the count without a's own, which stays in it
+        def take_out(a):  # the count without a's set
             mark(ctx, a, states[a.id], shared[a.id])
             ctx.occupancy.add_scratch(-1)
-            risk = _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
-            ctx.occupancy.add_scratch(+1)
             ctx.occupancy.clear_scratch()
-            return risk
 
-        def replace_set(a, new_shared, new_own):
-            if not new_own.size:
-                return  # no candidate under this steering: keep the previous family
-            mark(ctx, a, states[a.id], shared[a.id])
-            ctx.occupancy.add_scratch(-1)
-            shared[a.id], own[a.id] = new_shared, new_own
+        def put_in(a):
             mark(ctx, a, states[a.id], shared[a.id])
             ctx.occupancy.add_scratch(+1)
             ctx.occupancy.clear_scratch()
 
-        flying = [a for a in active if not states[a.id].arrived]
+        def others_risk():
+            return _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
+
+        def keep(a, new_shared, new_own):
+            if new_own.size:  # else no candidate under this steering: keep the previous family
+                shared[a.id], own[a.id] = new_shared, new_own
+
+        moving = [a for a in active if not states[a.id].arrived]
         for r in range(1, max(1, options.rounds)):
             if options.round_update == "simultaneous":
                 new = {}
-                for lo in range(0, len(flying), engine.batch):
-                    chunk = flying[lo:lo + engine.batch]
+                for lo in range(0, len(moving), engine.batch):
+                    chunk = moving[lo:lo + engine.batch]
+                    tasks = []
                     with ctx.timer.phase("aggregation"):
-                        tasks = [FamilyTask(a, states[a.id], risk_of(a)) for a in chunk]
+                        for a in chunk:
+                            take_out(a)
+                            tasks.append(FamilyTask(a, states[a.id], others_risk()))
+                            put_in(a)  # the others of this round still see it
                     new.update(zip((a.id for a in chunk),
                                    engine.families(ctx, tasks, lambda aid: say(f"{head} {r + 1}: field {aid}"))))
                 with ctx.timer.phase("aggregation"):
-                    for a in flying:
-                        replace_set(a, *new[a.id])
+                    for a in moving:
+                        take_out(a)
+                        keep(a, *new[a.id])
+                        put_in(a)
             else:
-                for a in flying:
+                for a in moving:
                     say(f"{head} {r + 1}: field {a.id}")
                     with ctx.timer.phase("aggregation"):
-                        mark(ctx, a, states[a.id], shared[a.id])
-                        ctx.occupancy.add_scratch(-1)
-                        ctx.occupancy.clear_scratch()
-                        risk = _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
-                    new_shared, new_own = shared_family(ctx, a, states[a.id], risk)
-                    if new_own.size:
-                        shared[a.id], own[a.id] = new_shared, new_own
+                        take_out(a)
+                        risk = others_risk()
+                    keep(a, *shared_family(ctx, a, states[a.id], risk))
                     with ctx.timer.phase("aggregation"):
-                        mark(ctx, a, states[a.id], shared[a.id])
-                        ctx.occupancy.add_scratch(+1)
-                        ctx.occupancy.clear_scratch()
+                        put_in(a)
         for a in active:
             mark(ctx, a, states[a.id], shared[a.id])
             record_prediction(ctx, a)
