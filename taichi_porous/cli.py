@@ -122,11 +122,13 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
                f"arch {info.arch}; total {time.perf_counter() - t0:.2f} s -> {out}")
 
 
-def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None):
+def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None,
+                     field_coarsen=1):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
-    return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate), update_interval=update_interval,
+    return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate, coarsen=field_coarsen),
+                          update_interval=update_interval,
                           family_slack=slack, inspect=inspect, yield_to=yield_to)
 
 
@@ -228,11 +230,15 @@ def _summary(plan, report) -> str:
 @click.option("--address", default=None, help="Ray cluster to join (auto, ray://HOST:10001); default: a local instance.")
 @click.option("--workers", type=click.IntRange(1, 100000), default=None,
               help="Ray workers (default: one per CPU of the cluster, one Taichi thread each).")
+@click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
+              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): ~N^3 x fewer "
+                   "unknowns; streamlines and paths still avoid the scenario grid's solid.")
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
 def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, yield_to,
-         rrd_path, png_path, data_dir, max_memory, basis_path, engine_name, address, workers, quiet, arch, precision):
+         rrd_path, png_path, data_dir, max_memory, basis_path, engine_name, address, workers, field_coarsen, quiet,
+         arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
     from . import resources
 
@@ -249,10 +255,13 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
 
         basis = surrogate.load(basis_path)
         _check_basis(basis, basis_path, s)
+        if field_coarsen > 1:
+            raise InputError("<command line>", "--field-coarsen", field_coarsen,
+                             "1 with --surrogate (a basis lives on the scenario grid)")
     progress = None if quiet else _progress()
     order = priority_order.split(",") if priority_order else None
     options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
-                               yield_to=yield_to, surrogate=basis)
+                               yield_to=yield_to, surrogate=basis, field_coarsen=field_coarsen)
     engine = _engine(engine_name, address, workers, method)
     try:
         p, report, inspection = run_plan(s, method, options, progress, order, engine)
@@ -410,14 +419,17 @@ def bench_trace(seeds, as_json, arch):
               help="Comma-separated: local, ray. With two, each N runs with both and the wall-time ratio is printed.")
 @click.option("--repeats", type=click.IntRange(1, 10), default=1, show_default=True,
               help="Plans per process; the last is reported, the first's wall time apart (first calls of Taichi).")
+@click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
+              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): ~N^3 x fewer "
+                   "unknowns; streamlines and paths still avoid the scenario grid's solid.")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_plan(agents, seed, update_interval, engines, repeats, as_json, arch):
+def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, as_json, arch):
     """Decentralized planning on a random 128x128x32 city: time per phase and peak memory per N."""
     from .bench import plan as bench_plan_mod
 
     _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, engines=_engines(engines),
-                                        repeats=repeats), as_json)
+                                        repeats=repeats, field_coarsen=field_coarsen), as_json)
 
 
 @bench.command(name="scale")
@@ -425,14 +437,17 @@ def bench_plan(agents, seed, update_interval, engines, repeats, as_json, arch):
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True)
 @click.option("--engines", default="local", show_default=True, help="Comma-separated: local, ray (as bench plan).")
+@click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
+              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): ~N^3 x fewer "
+                   "unknowns; streamlines and paths still avoid the scenario grid's solid.")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_scale(agents, seed, update_interval, engines, as_json, arch):
+def bench_scale(agents, seed, update_interval, engines, field_coarsen, as_json, arch):
     """Decentralized planning with updates on a random 128x128x16 city of 2 km: time, memory, growth."""
     from .bench import plan as bench_plan_mod
 
     _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, bench_plan_mod.SCALE_CITY,
-                                        _engines(engines)), as_json)
+                                        _engines(engines), field_coarsen=field_coarsen), as_json)
 
 
 def _engines(text: str) -> tuple:
@@ -454,12 +469,12 @@ def _print_plan_rows(r: dict, as_json: bool) -> None:
         click.echo(json.dumps(r))
         return
     click.echo(f"{'agents':>7} {'engine':>6} {'status':>10} {'arrived':>8} {'wall s':>8} {'first s':>8} "
-               f"{'peak MB':>8}  phases (s)")
+               f"{'peak MB':>8} {'solves':>7}  phases (s)")
     for row in r["rows"]:
         ph = ", ".join(f"{k} {v:.2f}" for k, v in row["phases"].items())
         first = f"{row['first_wall_seconds']:>8.2f}" if "first_wall_seconds" in row else f"{'-':>8}"
         click.echo(f"{row['agents']:>7} {row['engine']:>6} {row['status']:>10} {row['arrived']:>8} "
-                   f"{row['wall_seconds']:>8.2f} {first} {row['peak_rss_mb']:>8.0f}  {ph}")
+                   f"{row['wall_seconds']:>8.2f} {first} {row['peak_rss_mb']:>8.0f} {row.get('solves', '-'):>7}  {ph}")
     if "growth_exponent" in r:
         click.echo(f"growth exponent of wall time in N: {r['growth_exponent']:.2f}")
     for name, by_n in r.get("wall_ratio", {}).items():
@@ -552,16 +567,20 @@ def surrogate_check(basis_path, scenario_paths, as_json, arch):
               type=click.Choice(["decentralized", "centralized", "sequential"]))
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=None)
 @click.option("--onboard", "onboard_agent", default=None, help="Replan this agent alone on one thread.")
+@click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
+              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): ~N^3 x fewer "
+                   "unknowns; streamlines and paths still avoid the scenario grid's solid.")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def profile_cmd(scenario_path, method, update_interval, onboard_agent, as_json, arch):
+def profile_cmd(scenario_path, method, update_interval, onboard_agent, field_coarsen, as_json, arch):
     """A plan run with Taichi's kernel profiler and phase timers (compile time apart)."""
     from . import profiling
 
     s = _load(scenario_path)
     if onboard_agent:
         _agent_or_fail(s, onboard_agent, scenario_path)
-    r = profiling.profile(s, method, _planner_options(64, update_interval, 0.1), onboard_agent, arch=arch)
+    r = profiling.profile(s, method, _planner_options(64, update_interval, 0.1, field_coarsen=field_coarsen),
+                          onboard_agent, arch=arch)
     click.echo(json.dumps(r, default=str) if as_json else profiling.format_profile(r))
 
 

@@ -97,6 +97,14 @@ class Grid:
         return (tuple(self.shape) == tuple(other.shape) and np.allclose(self.spacing, other.spacing)
                 and np.allclose(self.origin, other.origin))
 
+    def blocks(self, factor: int) -> tuple["Grid", tuple[int, int, int]]:
+        """(coarse grid, factors): the same domain in blocks of ``factor`` cells along each axis
+        that ``factor`` divides into at least two blocks (the other axes keep their cells)."""
+        f = tuple(int(factor) if n > 1 and n % factor == 0 and n // factor >= 2 else 1 for n in self.shape)
+        shape = tuple(n // k for n, k in zip(self.shape, f))
+        spacing = tuple(h * k for h, k in zip(self.spacing, f))
+        return Grid(self.origin, spacing, shape), f
+
     def coarsened(self, axes=None) -> "Grid":
         """Grid with ``axes`` (default: every axis of more than one cell) halved (rounded up) and
         their spacing doubled; axes of one cell stay."""
@@ -105,3 +113,9 @@ class Grid:
         shape = tuple((n + 1) // 2 if hv else n for n, hv in zip(self.shape, halve))
         spacing = tuple(h * 2 if hv else h for h, hv in zip(self.spacing, halve))
         return Grid(self.origin, spacing, shape)
+
+
+def block_mean(a: np.ndarray, factors) -> np.ndarray:
+    """(nx, ny, nz) -> (nx / fx, ny / fy, nz / fz): the mean of each block of ``factors`` cells."""
+    (nx, ny, nz), (fx, fy, fz) = a.shape, factors
+    return a.reshape(nx // fx, fx, ny // fy, fy, nz // fz, fz).mean(axis=(1, 3, 5))

@@ -189,8 +189,8 @@ def test_forbidden_excludes_own_marks(planar):
 def test_memory_and_overflow_guard():
     grid = _grid(True)
     occ = Occupancy(grid, K)
-    assert occ.memory_bytes() == K * grid.cells * (2 + 1) + 32
-    assert Occupancy(grid, K, count_dtype="int32").memory_bytes() == K * grid.cells * (4 + 1) + 32
+    assert occ.memory_bytes() == K * grid.cells * (2 + 1) + 32 + 4 * grid.cells
+    assert Occupancy(grid, K, count_dtype="int32").memory_bytes() == K * grid.cells * (4 + 1) + 32 + 4 * grid.cells
     occ._added = occ.max_agents  # as if 32767 agents were in: one more must be refused
     with pytest.raises(OverflowError):
         occ.add_scratch()
@@ -232,3 +232,37 @@ def test_occupied_fraction_matches_numpy():
     scratch = occ.scratch_numpy()
     want = ((count - scratch)[0:6] > 0).mean(axis=0)
     assert np.allclose(occ.occupied_fraction(0, 6, minus_scratch=True), want)
+
+
+def test_tracked_window_fraction_follows_adds_and_removals():
+    """With a tracked window, occupied_fraction of that window comes from per-cell counts kept by
+    add_scratch: after random marks added and removed (some twice) it equals numpy's fraction of
+    the count grid, for a window tracked before and one tracked after the adds."""
+    from taichi_porous.grid import Grid
+    from taichi_porous.kernels.occupancy import Occupancy
+
+    g = Grid.from_bounds([0, 0, 0], [2, 2, 1], cells=[12, 10, 4])
+    occ = Occupancy(g, 6)
+    occ.reset()
+    occ.track(1, 5)
+    rng = np.random.default_rng(11)
+    arc = np.tile(np.arange(5, dtype=np.float32) * 0.3, (2, 1))
+    sets = []
+    for _ in range(6):
+        verts = rng.uniform([0.2, 0.2, 0.2], [1.8, 1.8, 0.8], (2, 5, 3)).astype(np.float32)
+        lo = rng.uniform(0, 1.2, (2, 6, 1)).astype(np.float32)
+        sets.append((verts, np.concatenate([lo, lo + rng.uniform(-0.3, 0.6, (2, 6, 1)).astype(np.float32)], -1)))
+    for verts, win in sets + sets[:2]:  # the first two sets are counted twice
+        occ.mark(verts, np.array([5, 5], np.int32), arc, win, 0.25)
+        occ.add_scratch(+1)
+    occ.clear_scratch()
+    for verts, win in sets[1:4]:
+        occ.mark(verts, np.array([5, 5], np.int32), arc, win, 0.25)
+        occ.add_scratch(-1)
+    occ.clear_scratch()
+    count = occ.count_numpy()
+    assert count.max() >= 2 and count.min() == 0
+    assert np.allclose(occ.occupied_fraction(1, 5), (count[1:5] > 0).mean(axis=0))
+    occ.track(0, 3)  # recounted from the grid
+    assert np.allclose(occ.occupied_fraction(0, 3), (count[0:3] > 0).mean(axis=0))
+    assert np.allclose(occ.occupied_fraction(2, 6), (count[2:6] > 0).mean(axis=0))  # untracked

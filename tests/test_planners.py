@@ -97,6 +97,34 @@ def test_centralized_head_on_pair_converges():
     assert len(sweeps) <= 4 and sweeps[-1] == 0
 
 
+def _pair(crossing: bool):
+    """Two planar agents: a flies east; b flies east on a lane 3 m north, or (``crossing``) north
+    across a's path, where both arrive at the same times at any admissible speed."""
+    agent = {"arrival_time": 12, "v_min": 0.4, "v_max": 1.0, "omega_max": 1.5}
+    b = ({"start": [0, -1.6, 0], "goal": [0, 1.6, 0]} if crossing else
+         {"start": [-1.6, 1.5, 0], "goal": [1.6, 1.5, 0]})
+    return scenario.from_dict({
+        "version": 1, "name": "pair", "separation": 0.3, "time_step": 0.1,
+        "domain": {"min": [-2, -2, 0], "max": [2, 2, 0], "cells": [96, 96, 1]},
+        "agents": [{"id": "a", "start": [-1.6, -1.5 if not crossing else 0.0, 0],
+                    "goal": [1.6, -1.5 if not crossing else 0.0, 0], **agent}, {"id": "b", **b, **agent}]})
+
+
+def test_decentralized_rounds_steer_only_agents_without_a_clear_profile():
+    """A family round re-solves an agent's field only when no speed profile on its family keeps out
+    of the others' sets: two lanes 3 m apart keep their map-only families (one solve each); two
+    crossing paths are steered, and the crossing is planned."""
+    options = _planner_options(64, None, 0.1)
+    far, report, _ = run_plan(_pair(False), "decentralized", options, None)
+    assert far.status == "solved" and report.ok
+    assert far.metrics["steering"] == {"steered": 0, "kept": 2 * (options.rounds - 1)}
+    assert far.metrics["solver"]["solves"] == 2
+    cross, report, _ = run_plan(_pair(True), "decentralized", options, None)
+    assert cross.metrics["steering"]["steered"] >= 1
+    assert cross.metrics["solver"]["solves"] == 2 + cross.metrics["steering"]["steered"]
+    assert cross.status == "solved" and report.ok, cross.failures
+
+
 def test_sequential_priority_order_is_respected():
     s = scenario.load(SCENARIOS / "paper-fig6.toml")
     order = ["blue", "green", "red"]

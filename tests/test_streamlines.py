@@ -105,6 +105,28 @@ def test_velocity_of_linear_potential_is_exact_inside(planar):
 
 
 @pytest.mark.parametrize("planar", [False, True])
+def test_fused_darcy_load_traces_what_the_velocity_array_traces(planar):
+    """load_darcy (one kernel, no velocity array) loads darcy_velocity's field bit for bit, so a
+    trace from it equals a trace from the array."""
+    grid = _grid(planar)
+    kappa, _, u, vel, start, goal, r = _field(grid, _box(grid))
+    tracer = sl.tracer_for(grid, 2000)
+    _, expected = tracer.padded_velocity(vel)
+    vmax = tracer.load_darcy(kappa, u)
+    loaded = tracer._vel.to_numpy().reshape(*sl._padded(grid.shape, grid.planar), 3)
+    assert np.array_equal(loaded[:, :, 0] if planar else loaded, expected)
+    assert vmax == pytest.approx(float(np.linalg.norm(vel, axis=-1).max()), rel=1e-6)
+    seeds = sl.seed_points(start, r + grid.half_diagonal, 40, grid.planar, tracer.sampler())
+    step = 0.25 * min(grid.spacing[: grid.ndim])
+    fused = tracer.trace(None, _box(grid), seeds, goal, r, step, 20.0)
+    plain = tracer.trace(vel, _box(grid), seeds, goal, r, step, 20.0)
+    assert np.array_equal(fused.count, plain.count) and np.array_equal(fused.status, plain.status)
+    assert np.array_equal(fused.points, plain.points, equal_nan=True)
+    with pytest.raises(ValueError, match="load_darcy"):
+        tracer.trace(None, _box(grid), seeds, goal, r, step, 20.0)  # the array upload replaced it
+
+
+@pytest.mark.parametrize("planar", [False, True])
 def test_face_fluxes_are_divergence_free_off_dirichlet_cells(planar):
     grid = _grid(planar)
     solid = _box(grid)
@@ -270,6 +292,24 @@ def test_statuses_of_constructed_cases():
     # STALLED: no flow at all.
     lines = tracer.trace(np.zeros_like(east), free, seeds[:1], goal, 0.1, 0.02, 10.0)
     assert lines.status[0] == sl.STALLED and lines.count[0] == 1
+
+
+def test_streamlines_stop_at_a_solid_finer_than_the_field():
+    """A field on blocks of 2 x 2 cells traced against the fine solid: a streamline heading east
+    stops in front of a fine wall that covers only half of a coarse cell, not at that cell."""
+    fine = Grid.from_bounds((0.0, 0.0, 0.0), (3.0, 1.5, 0.0), cells=(24, 12, 1))
+    coarse, factors = fine.blocks(2)
+    assert coarse.shape == (12, 6, 1) and factors == (2, 2, 1)
+    solid = np.zeros(fine.shape, bool)
+    solid[13] = True  # x in [1.625, 1.75): the east half of coarse column 6, [1.5, 1.75)
+    east = np.zeros((*coarse.shape, 3), np.float32)
+    east[..., 0] = 1.0
+    step = 0.02
+    lines = sl.tracer_for(coarse, 400).trace(east, solid, [[0.5, 0.75, 0.0]], [2.9, 0.75, 0.0], 0.05, step, 10.0)
+    last = lines.points[0, lines.count[0] - 1]
+    assert lines.status[0] == sl.HIT_SOLID and 1.625 - step <= last[0] < 1.625
+    with pytest.raises(ValueError, match="solid"):
+        sl.tracer_for(coarse, 400).trace(east, solid[:-1], [[0.5, 0.75, 0.0]], [2.9, 0.75, 0.0], 0.05, step, 10.0)
 
 
 def test_tracer_validates_inputs():

@@ -69,3 +69,7 @@ def test_cli_build_check_and_a_basis_on_another_grid(tmp_path):
     r = CliRunner().invoke(cli.main, ["plan", "scenarios/paper-fig6.toml", "--surrogate", str(bad), "--out",
                                       str(tmp_path / "p.json"), "--quiet"])
     assert r.exit_code == 2 and "bad.npz: <file>" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(cli.main, ["plan", "scenarios/paper-fig6.toml", "--surrogate", str(basis),
+                                      "--field-coarsen", "2", "--out", str(tmp_path / "p.json"), "--quiet"])
+    assert r.exit_code == 2 and "--field-coarsen = 2: expected 1 with --surrogate" in r.output, r.output
+    assert not (tmp_path / "p.json").exists()

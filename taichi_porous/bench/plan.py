@@ -23,7 +23,7 @@ SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers"
               **_TRAFFIC}
 
 
-def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, out) -> None:
+def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, field_coarsen, out) -> None:
     from .. import runtime, scenario
     from ..cli import _planner_options, run_plan
     from ..engine import engine_for
@@ -41,7 +41,7 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
         walls = []
         for _ in range(repeats):  # the first pays Taichi's first calls (compile or cache load), here and in workers
             t0 = time.perf_counter()
-            plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1), None,
+            plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1, field_coarsen=field_coarsen), None,
                                        engine=engine)
             walls.append(time.perf_counter() - t0)
     except Exception as exc:  # reported as a row: the other N still run
@@ -58,12 +58,13 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
     out.put({**row, "status": plan.status,
              "arrived": sum(a.arrived_at is not None for a in plan.agents),
              "verified": report.ok, "wall_seconds": walls[-1], "phases": phases,
+             "solves": plan.metrics["solver"]["solves"], "steering": plan.metrics.get("steering"),
              "peak_rss_mb": peak_rss_bytes() / 2**20,  # this process only (not Ray's workers)
              "failures": [f["reason"] for f in plan.failures][:3]})
 
 
 def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None, engines=("local",),
-        repeats: int = 1) -> dict:
+        repeats: int = 1, field_coarsen: int = 1) -> dict:
     """One row per (N, engine), each in a fresh spawned process that plans ``repeats`` times and
     reports the last (with ``first_wall_seconds`` when repeats > 1); with two engines, the ratio of
     each N's wall time to the first engine's."""
@@ -73,7 +74,7 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
     for n in agents:
         for name in engines:
             q = ctx.Queue()
-            p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, name, repeats, q))
+            p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, name, repeats, field_coarsen, q))
             p.start()
             while True:  # a child that dies (killed, out of memory) must not leave us waiting
                 try:
@@ -84,7 +85,7 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
                         raise RuntimeError(f"bench process for {n} agents died (exit code {p.exitcode})") from None
             p.join()
     out = {"grid": list(city["cells"]), "size_m": list(city["size"]), "update_interval": update_interval,
-           "repeats": repeats, "rows": rows}
+           "repeats": repeats, "field_coarsen": field_coarsen, "rows": rows}
     base = [r for r in rows if r["engine"] == engines[0]]
     if len(base) >= 2:
         import numpy as np

@@ -58,6 +58,10 @@ class Occupancy:
         # Box of what the scratch holds: [k0, k1, i0, i1, j0, j1, l0, l1] (inclusive), so that
         # adding and clearing touch only that box, not the whole K x cells grid.
         self.box = ti.field(ti.i32, shape=8)
+        # cells' number of slabs held in the tracked window [track[0], track[1]) (``track``), kept
+        # by _add, so that ``occupied_fraction`` of that window reads one grid, not K of them
+        self.held = ti.field(ti.i32, shape=grid.shape)
+        self.track_window = (0, 0)
         # Grid constants are baked into the kernels (they are fixed per instance).
         self._origin = tuple(float(v) for v in grid.origin)
         self._spacing = tuple(float(v) for v in grid.spacing)
@@ -69,14 +73,15 @@ class Occupancy:
 
     # ------------------------------------------------------------------ host API
     def memory_bytes(self) -> int:
-        """Device bytes held: count grid + scratch + box."""
+        """Device bytes held: count grid + scratch + box + held slabs per cell."""
         n = self.slabs * self.grid.cells
-        return n * self._count_itemsize + n + 8 * 4
+        return n * self._count_itemsize + n + 8 * 4 + 4 * self.grid.cells
 
     def reset(self) -> None:
-        """Zero the counts and the scratch."""
+        """Zero the counts and the scratch (the tracked window stays, with nothing held)."""
         self.count.fill(0)
         self.scratch.fill(0)
+        self.held.fill(0)
         self._empty_box()
         self._added = 0
 
@@ -113,8 +118,17 @@ class Occupancy:
             raise OverflowError(f"more than {self.max_agents} agents in the count grid; use count_dtype='int32'")
         box = self._box()
         if box is not None:
-            self._add(sign, *box)
+            self._add(sign, *self.track_window, *box)
         self._added += sign
+
+    def track(self, first: int, last: int) -> None:
+        """Keep, from now on, each cell's number of slabs in [first, last) that the count holds,
+        so that ``occupied_fraction(first, last)`` costs one pass over the cells (the planner asks
+        for one window per epoch, once per agent)."""
+        first, last = self._window(first, last)
+        if (first, last) != self.track_window:
+            self.track_window = (first, last)
+            self._recount(first, last)
 
     def clear_scratch(self) -> None:
         """Zero the scratch inside the box of what was marked since the last clear."""
@@ -126,21 +140,41 @@ class Occupancy:
     def occupied_fraction(self, first: int, last: int, minus_scratch: bool = False) -> np.ndarray:
         """(nx, ny, nz) float32: the fraction of slabs [first, last) in which a cell is held by the
         count grid (minus the scratch when asked), in one kernel over the cells."""
-        first = max(0, min(int(first), self.slabs - 1))
-        last = max(first + 1, min(int(last), self.slabs))
+        first, last = self._window(first, last)
+        if (first, last) == self.track_window and not minus_scratch:
+            return (self.held.to_numpy() / np.float32(last - first)).astype(np.float32)
         out = np.zeros(self.grid.shape, np.float32)
         self._fraction(first, last, 1 if minus_scratch else 0, out)
         return out
 
+    def _window(self, first: int, last: int) -> tuple[int, int]:
+        first = max(0, min(int(first), self.slabs - 1))
+        return first, max(first + 1, min(int(last), self.slabs))
+
+    @ti.kernel
+    def _recount(self, k0: ti.i32, k1: ti.i32):
+        for i, j in ti.ndrange(self.grid.shape[0], self.grid.shape[1]):  # columns, as _fraction
+            for l in range(self.grid.shape[2]):
+                self.held[i, j, l] = 0
+            for k in range(k0, k1):
+                for l in range(self.grid.shape[2]):
+                    if self.count[k, i, j, l] > 0:
+                        self.held[i, j, l] += 1
+
     @ti.kernel
     def _fraction(self, k0: ti.i32, k1: ti.i32, minus: ti.i32, out: ti.types.ndarray(dtype=ti.f32, ndim=3)):
-        for i, j, l in ti.ndrange(*self.grid.shape):
-            held = 0
+        # a thread per (i, j) column walks the slabs, each a contiguous run of z cells (a thread per
+        # cell reading its K slabs, 2 x cells bytes apart, ran 3x slower)
+        for i, j in ti.ndrange(self.grid.shape[0], self.grid.shape[1]):
+            for l in range(self.grid.shape[2]):
+                out[i, j, l] = 0.0
             for k in range(k0, k1):
-                c = ti.cast(self.count[k, i, j, l], ti.i32) - minus * ti.cast(self.scratch[k, i, j, l], ti.i32)
-                if c > 0:
-                    held += 1
-            out[i, j, l] = held / ti.cast(k1 - k0, ti.f32)
+                for l in range(self.grid.shape[2]):
+                    c = ti.cast(self.count[k, i, j, l], ti.i32) - minus * ti.cast(self.scratch[k, i, j, l], ti.i32)
+                    if c > 0:
+                        out[i, j, l] += 1.0
+            for l in range(self.grid.shape[2]):
+                out[i, j, l] /= ti.cast(k1 - k0, ti.f32)
 
     def scratch_numpy(self) -> np.ndarray:
         """(K, nx, ny, nz) bool: the scratch."""
@@ -265,14 +299,19 @@ class Occupancy:
                                         self.scratch[k, i, j, l] = ti.u8(1)
 
     @ti.kernel
-    def _add(self, sign: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32,
-             j1: ti.i32, l0: ti.i32, l1: ti.i32):
-        # Parallel over (k, i, j) columns, a contiguous serial run over l: each cell has one
-        # writer, so a plain read-modify-write, no atomic.
+    def _add(self, sign: ti.i32, t0: ti.i32, t1: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32,
+             j0: ti.i32, j1: ti.i32, l0: ti.i32, l1: ti.i32):
+        # Parallel over (k, i, j) columns, a contiguous serial run over l: each count cell has one
+        # writer, so a plain read-modify-write; held (per cell, over the slabs [t0, t1)) is shared
+        # by the slabs, so atomic.
         for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
+            tracked = t0 <= k < t1
             for l in range(l0, l1 + 1):
-                c = ti.cast(self.count[k, i, j, l], ti.i32) + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
+                old = ti.cast(self.count[k, i, j, l], ti.i32)
+                c = old + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
                 self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
+                if tracked and (old > 0) != (c > 0):
+                    ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
 
     @ti.kernel
     def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32,

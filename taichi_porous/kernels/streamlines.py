@@ -150,6 +150,19 @@ def _padded(shape, planar: bool) -> tuple[int, int, int]:
     return shape[0] + 2, shape[1] + 2, 1 if planar else shape[2] + 2
 
 
+@ti.func
+def _mirrored(p, n, planar: ti.template()):
+    """(cell, sign) of padded node p: the cell it copies (itself inside, the wall cell for a
+    ghost) and the per-axis sign (-1 on the wall-normal axis of a ghost)."""
+    c = ti.Vector([0, 0, 0])
+    sign = ti.Vector([1.0, 1.0, 1.0])
+    for a in ti.static(range(2 if planar else 3)):
+        c[a] = ti.min(ti.max(p[a] - 1, 0), n[a] - 1)
+        if p[a] == 0 or p[a] == n[a] + 1:
+            sign[a] = -1.0
+    return c, sign
+
+
 @ti.kernel
 def _pack_kernel(src: _ND4, planar: ti.template(), dst: ti.types.ndarray(ndim=1)) -> float:
     """Fill the padded flat array from (nx, ny, nz, 3); returns max |v| (for the stall floor)."""
@@ -157,16 +170,40 @@ def _pack_kernel(src: _ND4, planar: ti.template(), dst: ti.types.ndarray(ndim=1)
     pad = ti.Vector([n[0] + 2, n[1] + 2, 1 if ti.static(planar) else n[2] + 2])
     vmax2 = 0.0
     for i, j, k in ti.ndrange(pad[0], pad[1], pad[2]):
-        p = ti.Vector([i, j, k])
-        c = ti.Vector([0, 0, 0])
-        sign = ti.Vector([1.0, 1.0, 1.0])
-        for a in ti.static(range(2 if planar else 3)):
-            c[a] = ti.min(ti.max(p[a] - 1, 0), n[a] - 1)
-            if p[a] == 0 or p[a] == n[a] + 1:
-                sign[a] = -1.0
+        c, sign = _mirrored(ti.Vector([i, j, k]), n, planar)
         v = ti.Vector([src[c[0], c[1], c[2], 0], src[c[0], c[1], c[2], 1], src[c[0], c[1], c[2], 2]])
         if ti.static(planar):
             v[2] = 0.0
+        dst[(i * pad[1] + j) * pad[2] + k] = v * sign
+        ti.atomic_max(vmax2, v.norm_sqr())
+    return ti.sqrt(vmax2)
+
+
+@ti.func
+def _face_flux(kappa: ti.template(), u: ti.template(), I, axis: ti.template(), h):
+    """Darcy flux on the low face of cell I along ``axis`` (0 on the walls), as _face_flux_kernel."""
+    f = 0.0
+    if 0 < I[axis] < kappa.shape[axis]:
+        a = I - ti.Vector.unit(3, axis, ti.i32)
+        du = ti.cast(u[I], ti.f64) - ti.cast(u[a], ti.f64)
+        f = -harmonic(kappa[a], kappa[I]) * ti.cast(du / h, float)
+    return f
+
+
+@ti.kernel
+def _darcy_pack_kernel(kappa: _ND3, u: _ND3, h: _V3, planar: ti.template(), dst: ti.types.ndarray(ndim=1)) -> float:
+    """_face_flux_kernel, _center_kernel and _pack_kernel in one pass: the padded flat velocity of
+    ``-kappa grad u`` (each cell's two faces per axis averaged; ghosts mirror their wall cell with
+    the normal component negated); returns max |v|."""
+    n = ti.Vector([kappa.shape[0], kappa.shape[1], kappa.shape[2]])
+    pad = ti.Vector([n[0] + 2, n[1] + 2, 1 if ti.static(planar) else n[2] + 2])
+    vmax2 = 0.0
+    for i, j, k in ti.ndrange(pad[0], pad[1], pad[2]):
+        c, sign = _mirrored(ti.Vector([i, j, k]), n, planar)
+        v = ti.Vector([0.0, 0.0, 0.0])
+        for a in ti.static(range(2 if planar else 3)):
+            up = c + ti.Vector.unit(3, a, ti.i32)
+            v[a] = 0.5 * (_face_flux(kappa, u, c, a, h[a]) + _face_flux(kappa, u, up, a, h[a]))
         dst[(i * pad[1] + j) * pad[2] + k] = v * sign
         ti.atomic_max(vmax2, v.norm_sqr())
     return ti.sqrt(vmax2)
@@ -255,8 +292,8 @@ def _row(mat, q: ti.template()):
 
 
 @ti.kernel
-def _trace_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, solid: ti.types.ndarray(ndim=1), n: _I3, lo: _V3,
-                  h: _V3, seeds: ti.types.ndarray(ndim=2), m: ti.i32, chunk: ti.i32, goal: _V3,
+def _trace_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, solid: ti.types.ndarray(ndim=1), sn: _I3,
+                  s_inv_h: _V3, n: _I3, lo: _V3, h: _V3, seeds: ti.types.ndarray(ndim=2), m: ti.i32, chunk: ti.i32, goal: _V3,
                   goal_r2: float, step: float, max_length: float, v_floor: float, planar: ti.template(),
                   lanes: ti.template(), stride: ti.template(), points: ti.types.ndarray(ndim=3), count: ti.types.ndarray(ndim=1),
                   length: ti.types.ndarray(ndim=1), status: ti.types.ndarray(ndim=1),
@@ -297,7 +334,7 @@ def _trace_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, solid: ti.types.ndarr
                     sid[q], st[q], k[q], nstep[q], arc[q] = s, RUNNING, 0, 0, 0.0
                     if not _inside(p, lo, hi, planar):
                         st[q] = LEFT_DOMAIN
-                    elif _in_solid(solid, p, lo, inv_h, n, planar):
+                    elif _in_solid(solid, p, lo, s_inv_h, sn, planar):
                         st[q] = HIT_SOLID
                     else:
                         for a in ti.static(range(3)):
@@ -344,7 +381,7 @@ def _trace_kernel(vel: ti.types.ndarray(ndim=1), pad: _I3, solid: ti.types.ndarr
                             st[q] = STALLED
                         elif not _inside(xn, lo, hi, planar):
                             st[q] = LEFT_DOMAIN
-                        elif _in_solid(solid, xn, lo, inv_h, n, planar):
+                        elif _in_solid(solid, xn, lo, s_inv_h, sn, planar):
                             st[q] = HIT_SOLID
                         else:
                             for a in ti.static(range(3)):
@@ -429,6 +466,7 @@ class StreamlineTracer:
         self._lo = ti.Vector(grid.origin)
         self._h = ti.Vector(grid.spacing)
         self._capacity = 0
+        self._vmax = None  # max |v| of the velocity load_darcy loaded, None otherwise
         cpu = runtime.ensure().arch in ("x64", "arm64")
         self._lanes, self._chunk, self._stride = (_LANES_CPU, _CHUNK_CPU, _TASK_ITEMS_CPU) if cpu else (1, 1, 1)
         # On a CPU the kernel writes straight into the array it returns (a fresh np.empty: only the
@@ -441,12 +479,29 @@ class StreamlineTracer:
             self._capacity = max(m, 2 * self._capacity, 64)
             self._points = ti.ndarray(runtime.real_dtype(), (self._capacity, self.max_points, 3))
 
-    def _load_velocity(self, velocity: np.ndarray) -> float:
-        """Upload (nx, ny, nz, 3) velocity; returns its max |v|."""
+    def _load_velocity(self, velocity) -> float:
+        """Upload (nx, ny, nz, 3) velocity (None: keep the one ``load_darcy`` loaded); returns its
+        max |v|."""
+        if velocity is None:
+            if self._vmax is None:
+                raise ValueError("velocity None: nothing was loaded with load_darcy")
+            return self._vmax
+        self._vmax = None
         v = _check("velocity", velocity, (*self.grid.shape, 3), runtime.np_real())
         if not np.isfinite(v).all():  # a NaN position would index outside the arrays
             raise ValueError("velocity: expected finite values")
         return _pack_kernel(v, self.grid.planar, self._vel)
+
+    def load_darcy(self, kappa: np.ndarray, u: np.ndarray) -> float:
+        """Load the Darcy velocity of (kappa, u) (nx, ny, nz), exactly ``darcy_velocity``'s, in
+        one kernel without an (nx, ny, nz, 3) array; ``sampler`` and ``trace`` with velocity None
+        then use it. Returns its max |v|."""
+        kappa = _check("kappa", kappa, self.grid.shape, runtime.np_real())
+        u = _check("u", u, self.grid.shape, np.float64)
+        if not (np.isfinite(kappa).all() and np.isfinite(u).all()):
+            raise ValueError("kappa, u: expected finite values")
+        self._vmax = _darcy_pack_kernel(kappa, u, self._h, self.grid.planar, self._vel)
+        return self._vmax
 
     def sample(self, velocity: np.ndarray, points) -> np.ndarray:
         """Velocity (nx, ny, nz, 3) sampled at points (K, 3) (m) -> (K, 3), as the tracer sees it."""
@@ -472,8 +527,9 @@ class StreamlineTracer:
                      for a in range(self.grid.ndim))
         return axes, (values[:, :, 0] if self.grid.planar else values)
 
-    def sampler(self, velocity: np.ndarray):
-        """A callable (K, 3) -> (K, 3) sampling ``velocity`` (uploaded now), e.g. for ``seed_points``.
+    def sampler(self, velocity=None):
+        """A callable (K, 3) -> (K, 3) sampling ``velocity`` (uploaded now; None: the one
+        ``load_darcy`` loaded), e.g. for ``seed_points``.
         Valid until the next upload of another velocity into this tracer."""
         self._load_velocity(velocity)
         return self._sample_loaded
@@ -482,7 +538,9 @@ class StreamlineTracer:
               step: float, max_length: float, stall_relative: float = STALL_RELATIVE) -> Streamlines:
         """Trace dx/ds = v/|v| from every seed.
 
-        velocity (nx, ny, nz, 3) cell-centred (any unit); solid (nx, ny, nz) bool; seeds (M, 3) m;
+        velocity (nx, ny, nz, 3) cell-centred (any unit), or None for the one ``load_darcy`` loaded; solid
+        (nx, ny, nz) bool, or on a grid of the same domain that splits each cell into a whole number
+        of cells per axis (a field solved on blocks stops at the fine solid); solid (nx, ny, nz) bool; seeds (M, 3) m;
         goal (3,) m and goal_radius m (in a planar problem only x, y count); step: RK4 arc step (m);
         max_length (m). Seeds are moved onto the plane when planar.
         """
@@ -495,9 +553,14 @@ class StreamlineTracer:
             raise ValueError(f"step {step}, max_length {max_length}, goal_radius {goal_radius}: "
                              "expected step > 0, max_length > 0, goal_radius >= 0")
         goal = _check("goal", np.asarray(goal, dtype=float).reshape(-1), (3,))
-        solid = _check("solid", solid, grid.shape)
+        solid = np.asarray(solid)
+        if solid.ndim != 3 or any(s < n or s % n for s, n in zip(solid.shape, grid.shape)):
+            raise ValueError(f"solid: shape {solid.shape}, expected {grid.shape} or a whole multiple of it per axis")
         v_floor = stall_relative * self._load_velocity(velocity)
+        if self._solid.shape[0] != solid.size:
+            self._solid = ti.ndarray(ti.u8, solid.size)
         self._solid.from_numpy(np.ascontiguousarray(solid, dtype=np.uint8).reshape(-1))
+        fine_h = np.asarray(grid.spacing) * np.asarray(grid.shape) / np.asarray(solid.shape)
         m = len(seeds)
         if self._host_output:
             buffer = np.empty((max(m, 1), self.max_points, 3), np.float32)
@@ -509,7 +572,8 @@ class StreamlineTracer:
         status = np.zeros(m, np.int8)
         steps = np.zeros(m, np.int32)
         if m:
-            _trace_kernel(self._vel, self._pad, self._solid, self._n, self._lo, self._h,
+            _trace_kernel(self._vel, self._pad, self._solid, ti.Vector(solid.shape, ti.i32),
+                          ti.Vector(list(1.0 / fine_h)), self._n, self._lo, self._h,
                           np.ascontiguousarray(seeds), m, self._chunk, ti.Vector(goal),
                           float(goal_radius) ** 2, float(step), float(max_length), v_floor, grid.planar,
                           self._lanes, self._stride, buffer, count, length, status, steps)

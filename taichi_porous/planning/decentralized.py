@@ -118,13 +118,17 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             shared[a.id], own[a.id] = sh, ow
         with ctx.timer.phase("aggregation"):
             ctx.occupancy.reset()
+            ctx.occupancy.track(ctx.slabs.index(t_u), risk_end_slab)  # the window every risk field reads
             for a in active:
                 mark(ctx, a, states[a.id], shared[a.id])
                 ctx.occupancy.add_scratch(+1)
             ctx.occupancy.clear_scratch()
 
-        def take_out(a):  # the count without a's set
-            mark(ctx, a, states[a.id], shared[a.id])
+        risk_slabs = slice(ctx.slabs.index(t_u), risk_end_slab)
+
+        def take_out(a, marked=False):  # the count without a's set (``marked``: the scratch holds it)
+            if not marked:
+                mark(ctx, a, states[a.id], shared[a.id])
             ctx.occupancy.add_scratch(-1)
             ctx.occupancy.clear_scratch()
 
@@ -133,8 +137,23 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             ctx.occupancy.add_scratch(+1)
             ctx.occupancy.clear_scratch()
 
+        def in_conflict(a):
+            """Whether a's field is steered this round; leaves a's set in the scratch. Without
+            updates, when no speed profile on its family keeps out of all the others' current sets
+            (steering serves to find one; the choice is final). With updates, when its set meets
+            theirs in the steering window at all: the next epoch starts from where it then is, and
+            families steered apart leave room for it (measured: keeping those that merely had a
+            profile left the Fig. 11 pair covered at the first update). Either test is a function
+            of shared information like the rest; an empty family is steered."""
+            mark(ctx, a, states[a.id], shared[a.id])
+            if interval:
+                fam = shared[a.id]
+                return fam.size == 0 or bool(forbidden_for(ctx, fam)[:, risk_slabs].any())
+            forbidden = forbidden_for(ctx, own[a.id])
+            return own[a.id].size == 0 or choose(ctx, a, states[a.id], own[a.id], forbidden)[0] is None
+
         def others_risk():
-            return _others_risk(ctx, ctx.slabs.index(t_u), risk_end_slab, options.risk_gain)
+            return _others_risk(ctx, risk_slabs.start, risk_slabs.stop, options.risk_gain)
 
         def keep(a, new_shared, new_own):
             if new_own.size:  # else no candidate under this steering: keep the previous family
@@ -144,8 +163,16 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         for r in range(1, max(1, options.rounds)):
             if options.round_update == "simultaneous":
                 new = {}
-                for lo in range(0, len(moving), engine.batch):
-                    chunk = moving[lo:lo + engine.batch]
+                with ctx.timer.phase("aggregation"):
+                    steered = []
+                    for a in moving:
+                        if in_conflict(a):
+                            steered.append(a)
+                        ctx.occupancy.clear_scratch()
+                ctx.steering["steered"] += len(steered)
+                ctx.steering["kept"] += len(moving) - len(steered)
+                for lo in range(0, len(steered), engine.batch):
+                    chunk = steered[lo:lo + engine.batch]
                     tasks = []
                     with ctx.timer.phase("aggregation"):
                         for a in chunk:
@@ -155,15 +182,22 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     new.update(zip((a.id for a in chunk),
                                    engine.families(ctx, tasks, lambda aid: say(f"{head} {r + 1}: field {aid}"))))
                 with ctx.timer.phase("aggregation"):
-                    for a in moving:
+                    for a in steered:
                         take_out(a)
                         keep(a, *new[a.id])
                         put_in(a)
             else:
                 for a in moving:
+                    with ctx.timer.phase("aggregation"):
+                        conflict = in_conflict(a)
+                        if not conflict:
+                            ctx.occupancy.clear_scratch()
+                    ctx.steering["steered" if conflict else "kept"] += 1
+                    if not conflict:
+                        continue
                     say(f"{head} {r + 1}: field {a.id}")
                     with ctx.timer.phase("aggregation"):
-                        take_out(a)
+                        take_out(a, marked=True)
                         risk = others_risk()
                     keep(a, *shared_family(ctx, a, states[a.id], risk))
                     with ctx.timer.phase("aggregation"):

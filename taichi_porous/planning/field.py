@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SolverError
-from ..grid import Grid
+from ..grid import Grid, block_mean
 from ..kernels import permeability as perm
 from ..kernels import poisson, streamlines
 
@@ -20,6 +20,10 @@ from ..kernels import poisson, streamlines
 @dataclass(frozen=True)
 class FieldOptions:
     solver: str = "mgpcg"
+    # relative residual of a planning field. 1e-4 gives the same families on the bench city in 2/3
+    # of the iterations, but every agent recomputes the others' families, and parallel sums make
+    # the solve's last digits vary with the thread count: a tight tolerance keeps that variation
+    # (and so the chance that a near-tie between candidates resolves differently) negligible
     tol: float = 1e-6
     seeds: int = 64
     ball_cells: float = 1.5  # Dirichlet ball radius in cells of the finest axis
@@ -27,20 +31,32 @@ class FieldOptions:
     kappa_min: float = 1e-3
     risk_power: float = 2.0
     surrogate: object = None  # a surrogate.Basis on this grid: MGPCG starts from its reduced solution
+    # solve on blocks of coarsen cells per axis (``field_grid``): ~coarsen^3 fewer unknowns; the
+    # streamlines still stop at the scenario grid's solid, and paths are checked on it
+    coarsen: int = 1
 
 
 @dataclass(frozen=True)
 class Field:
-    """u, kappa: (nx, ny, nz); dirichlet: int8 (nx, ny, nz), 1 start ball, 2 goal ball;
-    velocity: (nx, ny, nz, 3) Darcy velocity; lines: the traced streamlines."""
+    """grid: the field grid (``field_grid``); u, kappa: on it; dirichlet: int8 on it, 1 start
+    ball, 2 goal ball; lines: the streamlines traced in the Darcy velocity
+    (``streamlines.darcy_velocity(grid, kappa, u)``)."""
 
+    grid: Grid
     u: np.ndarray
     kappa: np.ndarray
     dirichlet: np.ndarray
-    velocity: np.ndarray
     solve: poisson.SolveResult
     lines: streamlines.Streamlines
     ball_radius: float
+
+
+def field_grid(grid: Grid, options: FieldOptions) -> tuple[Grid, tuple[int, int, int]]:
+    """(grid the Darcy problem is solved on, cells of ``grid`` per field cell along each axis):
+    ``grid`` itself, or with ``options.coarsen`` > 1 its blocks (``Grid.blocks``)."""
+    if options.coarsen <= 1:
+        return grid, (1, 1, 1)
+    return grid.blocks(options.coarsen)
 
 
 def ball_radius(grid: Grid, options: FieldOptions) -> float:
@@ -68,10 +84,15 @@ def dirichlet_mask(grid: Grid, start, goal, radius: float) -> np.ndarray:
 
 
 def problem(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: FieldOptions = FieldOptions()):
-    """(kappa float64 (nx, ny, nz), dirichlet int8 (nx, ny, nz)) of one agent's Darcy problem."""
+    """(kappa, dirichlet int8) of one agent's Darcy problem on ``field_grid(grid, options)``; solid
+    and risk are on ``grid``. A field cell's permeability is the geometric mean of its cells'
+    (the usual upscaling of a heterogeneous medium: a block half solid conducts ~1 % of a free one)."""
     kappa = perm.permeability(risk, solid, kappa_solid=options.kappa_solid, kappa_min=options.kappa_min,
                               power=options.risk_power)
-    return kappa, dirichlet_mask(grid, start, goal, ball_radius(grid, options))
+    fgrid, factors = field_grid(grid, options)
+    if factors != (1, 1, 1):
+        kappa = np.exp(block_mean(np.log(kappa), factors)).astype(kappa.dtype)
+    return kappa, dirichlet_mask(fgrid, start, goal, ball_radius(fgrid, options))
 
 
 def potential(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: FieldOptions = FieldOptions(),
@@ -82,7 +103,7 @@ def potential(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: Fi
     if kappa is None:
         kappa, dirichlet = problem(grid, solid, start, goal, risk, options)
     tol = options.tol if tol is None else tol
-    solver = poisson.solver_for(grid)
+    solver = poisson.solver_for(field_grid(grid, options)[0])
     if x0 is None and options.surrogate is not None:
         from .. import surrogate
 
@@ -102,20 +123,22 @@ def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float
     """Solve one source-sink Darcy problem and trace ``options.seeds`` streamlines.
 
     solid: bool (nx, ny, nz); risk: float (nx, ny, nz) in [0, 1] or None; max_length: streamline
-    length cap (m), e.g. ``v_max * (T - t0)``; x0: initial guess of the potential (see ``potential``).
+    length cap (m), e.g. ``v_max * (T - t0)``; x0: initial guess of the potential (see ``potential``)
+    on the field grid. The streamlines stop at ``solid`` whatever the field grid.
     """
-    r = ball_radius(grid, options)
+    fgrid, _ = field_grid(grid, options)
+    r = ball_radius(fgrid, options)
     kappa, dirichlet = problem(grid, solid, start, goal, risk, options)
     result = potential(grid, solid, start, goal, options=options, kappa=kappa, dirichlet=dirichlet, x0=x0)
-    velocity = streamlines.darcy_velocity(grid, kappa, result.u)
-    step = 0.5 * min(grid.spacing[: grid.ndim])
+    step = 0.5 * min(fgrid.spacing[: fgrid.ndim])
     max_points = int(np.ceil(max_length / step)) + 8
     start_pt = np.asarray(start, float)
     goal_pt = np.asarray(goal, float)
     if grid.planar:
         start_pt = np.array([start_pt[0], start_pt[1], grid.z_plane])
         goal_pt = np.array([goal_pt[0], goal_pt[1], grid.z_plane])
-    tracer = streamlines.tracer_for(grid, max_points)
-    seeds = streamlines.seed_points(start_pt, r, options.seeds, grid.planar, velocity_sampler=tracer.sampler(velocity))
-    lines = tracer.trace(velocity, solid, seeds, goal_pt, r, step, max_length)
-    return Field(result.u, kappa, dirichlet, velocity, result, lines, r)
+    tracer = streamlines.tracer_for(fgrid, max_points)
+    tracer.load_darcy(kappa, result.u)  # the velocity goes straight into the tracer
+    seeds = streamlines.seed_points(start_pt, r, options.seeds, grid.planar, velocity_sampler=tracer.sampler())
+    lines = tracer.trace(None, solid, seeds, goal_pt, r, step, max_length)
+    return Field(fgrid, result.u, kappa, dirichlet, result, lines, r)

@@ -244,28 +244,28 @@ def smooth(v: np.ndarray, curvature_max: float, slope_max: float | None, *, head
     best = v.copy()
     ok = _within_limits(v, h, ds, curvature_max, slope_max)  # the least smoothing may be none
     for sigma in sigmas:
+        if ok.all():
+            break
         if sigma * radius > 0.5 * ds * p and ok.any():
             break  # wider than half the path: nothing left to gain
         width = max(sigma * radius / max(ds, 1e-12), 0.5)
-        out = _gaussian(v, width, h)
+        todo = np.flatnonzero(~ok)  # each path is filtered on its own: the others are done
+        out = _gaussian(v[todo], width, h)
         for _ in range(2):
             out = resample(out, p)
         if slope_max is not None:
             # a dive the filter cannot flatten with the ends held (typically onto the goal): bound
             # the height profile's slope, then round the kinks that leaves (a Gaussian of unit
             # mass keeps the profile's slope bound)
-            steep = ~ok & (slope(out).max(axis=1) > 0.99 * slope_max)
+            steep = slope(out).max(axis=1) > 0.99 * slope_max
             if steep.any():
                 fixed = _gaussian(limit_climb(out[steep], slope_max), width, h)
                 for _ in range(2):
                     fixed = resample(fixed, p)
                 out[steep] = fixed
         good = _within_limits(out, h, ds, curvature_max, slope_max)
-        new = good & ~ok
-        best[new] = out[new]
-        ok |= good
-        if ok.all():
-            break
+        best[todo[good]] = out[good]
+        ok[todo[good]] = True
     return best, ok
 
 

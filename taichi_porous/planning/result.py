@@ -72,6 +72,8 @@ def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> Pl
         "slabs": ctx.slabs.count, "slab_seconds": ctx.slabs.duration,
         "prediction_radius": ctx.radius,
     }
+    if any(ctx.steering.values()):  # decentralized rounds: fields re-solved (steered) or kept
+        metrics["steering"] = dict(ctx.steering)
     status = "infeasible" if failures else "solved"
     plan = Plan(scn.name, method, status, t, tuple(agents), tuple(failures), metrics, {})
     return PlanResult(plan, dict(ctx.timer.seconds), inspection_of(ctx))

@@ -98,6 +98,8 @@ class Context:
     inspection: dict = field(default_factory=dict)  # agent id -> dict of AgentInspection fields
     solver_iterations: list = field(default_factory=list)
     solver_residuals: list = field(default_factory=list)
+    # family rounds: fields re-solved against the others' sets, and families kept (clear of them)
+    steering: dict = field(default_factory=lambda: {"steered": 0, "kept": 0})
     warm_starts: dict = field(default_factory=dict)  # (agent id, goal index) -> float32 last potential
     components: np.ndarray | None = None  # int labels of the free cells' connected components (lazy)
 
@@ -155,8 +157,10 @@ def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int 
     if o.warm_start:
         ctx.warm_starts[key] = f.u.astype(np.float32)
     if ctx.inspect and agent.id not in ctx.inspection:
-        kz = int(ctx.grid.cell_of(start)[2])
-        ctx.inspection[agent.id] = {"pressure_slice": f.u[:, :, kz].copy(), "slice_z": float(start[2]),
+        kz = int(f.grid.cell_of(start)[2])
+        fx, fy = (n // m for n, m in zip(ctx.grid.shape[:2], f.grid.shape[:2]))  # field cells -> grid cells
+        pressure = np.repeat(np.repeat(f.u[:, :, kz], fx, axis=0), fy, axis=1)
+        ctx.inspection[agent.id] = {"pressure_slice": pressure, "slice_z": float(start[2]),
                                     "streamlines": f.lines.points.copy(), "prediction": None}
     ctx.solver_iterations.append(f.solve.iterations)
     ctx.solver_residuals.append(f.solve.relres)
