@@ -66,3 +66,30 @@ def test_decentralized_plan_on_coarse_fields_verifies():
     options = _planner_options(64, None, 0.1, field_coarsen=2)
     p, report, _ = run_plan(s, "decentralized", options, None)
     assert p.status == "solved" and report.ok, p.failures
+
+
+def test_continuation_is_the_rest_of_the_flown_path():
+    """An agent without a new candidate at an update keeps flying the rest of its last path: the
+    continuation starts where the UAV is, ends at its goal, is as long as what is left, and keeps
+    within the turn limit the path was built to."""
+    from taichi_porous.kernels import speed_profile as sp
+    from taichi_porous.planning.paths import turn_curvature
+    from taichi_porous.planning.single import choose, continuation, forbidden_for
+
+    s = scenario.load(SCENARIOS / "paper-fig6.toml")
+    ctx = Context.build(s, _planner_options(64, None, 0.1))
+    ctx.occupancy.reset()
+    a = s.agents[0]
+    state = AgentState(ctx.planar_point(a.start), 0.0)
+    own = shared_family(ctx, a, state)[1]
+    choice, _ = choose(ctx, a, state, own, forbidden_for(ctx, own, own=False))
+    for t in (0.37 * choice.arrival_time, 0.8 * choice.arrival_time):
+        fam = continuation(ctx, choice, t)
+        assert fam.size == 1
+        v = fam.vertices[0]
+        assert np.allclose(v[0], choice.positions(np.array([t]))[0])
+        assert np.allclose(v[-1], choice.vertices[int(choice.node_index[-1])])  # the path's goal vertex
+        left = choice.length - sp.arc_at(choice.arc_step, choice.node_times, choice.node_index,
+                                         choice.arrival_time, np.array([t]))[0]
+        assert abs(fam.length[0] - left) <= choice.arc_step
+        assert turn_curvature(fam.vertices)[0, 1:-1].max() <= 1.1 * a.omega_max / a.v_max

@@ -25,8 +25,8 @@ from ..scenario import Scenario
 from .result import PlanResult, assemble
 from .sequential import priority_order
 from ..engine import FamilyTask, Local
-from .single import (AgentState, Context, PlannerOptions, choose, forbidden_for, mark, record_prediction,
-                     shared_family)
+from .single import (AgentState, Context, PlannerOptions, choose, continuation, forbidden_for, mark,
+                     record_prediction, shared_family)
 
 
 _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
@@ -112,10 +112,18 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         # are independent and the engine may run them in parallel. Everything is a function of
         # shared information, so every agent can repeat it.
         shared, own = {}, {}
+        continued = set()  # agents flying the rest of their last path this epoch (``continuation``)
         head = f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round"
         tasks = [FamilyTask(a, states[a.id]) for a in active]
         for a, (sh, ow) in zip(active, engine.families(ctx, tasks, lambda aid: say(f"{head} 1: field {aid}"))):
             shared[a.id], own[a.id] = sh, ow
+            if ow.size == 0 and states[a.id].airborne and pieces[a.id] and not states[a.id].arrived:
+                # no new candidate from its state (typically: none turns off its heading within the
+                # limits): it keeps flying the rest of its last path, which every agent can rebuild
+                # (the last choice is a function of shared information like the family it came from)
+                shared[a.id] = own[a.id] = continuation(ctx, pieces[a.id][-1][2], t_u)
+                continued.add(a.id)
+                ctx.steering["continued"] = ctx.steering.get("continued", 0) + 1
         with ctx.timer.phase("aggregation"):
             ctx.occupancy.reset()
             ctx.occupancy.track(ctx.slabs.index(t_u), risk_end_slab)  # the window every risk field reads
@@ -158,6 +166,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         def keep(a, new_shared, new_own):
             if new_own.size:  # else no candidate under this steering: keep the previous family
                 shared[a.id], own[a.id] = new_shared, new_own
+                continued.discard(a.id)
 
         moving = [a for a in active if not states[a.id].arrived]
         for r in range(1, max(1, options.rounds)):
@@ -212,12 +221,14 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         # an agent still on the ground that has no plan stays there for good (not in the airspace;
         # every agent knows it, by the same function of shared information; a later take-off
         # would leave its start_time). One in the air cannot stop: then planning stops.
-        give_up = False
-        for attempt in range(_REORDERS + 2 if by_priority else 1):
+        give_up = shrunk = False
+        for attempt in range(_REORDERS + 3 if by_priority else 1):
             choices, epoch_failures = {}, []
             if by_priority:
-                # an agent holding at its goal cannot give way: it ranks above every flying one
-                active.sort(key=lambda a: (not states[a.id].arrived, rank[a.id]))
+                # an agent holding at its goal cannot give way: it ranks above every flying one;
+                # one in the air ranks above those still on the ground, since it cannot stay out
+                # of the airspace (without a plan it stops the planning; they would stay grounded)
+                active.sort(key=lambda a: (not states[a.id].arrived, not states[a.id].airborne, rank[a.id]))
                 ctx.occupancy.reset()  # from here on the count holds the sets of the agents already placed
             for a in active:
                 st = states[a.id]
@@ -258,10 +269,25 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 break
             blocked = epoch_failures[0]["agent"]
             flying = [a.id for a in active if not states[a.id].arrived]
-            if own[blocked].size == 0 or flying[0] == blocked or attempt == _REORDERS:
+            if own[blocked].size == 0 or flying[0] == blocked or attempt >= _REORDERS:
                 # its own set is empty, nobody flying ranks above it, or the reorders are spent
                 if states[blocked].airborne:
-                    break
+                    # last resort before planning stops: it and every airborne agent above it keep
+                    # to the rest of their last paths, whose sets are a single path's sweep (a
+                    # deterministic step like the reorders)
+                    if shrunk:
+                        break
+                    shrunk = True
+                    above = active[:next(i for i, a in enumerate(active) if a.id == blocked) + 1]
+                    narrowed = [a for a in above if states[a.id].airborne and not states[a.id].arrived
+                                and pieces[a.id] and a.id not in continued]
+                    if not narrowed:
+                        break
+                    for a in narrowed:
+                        shared[a.id] = own[a.id] = continuation(ctx, pieces[a.id][-1][2], t_u)
+                        continued.add(a.id)
+                    ctx.steering["continued"] = ctx.steering.get("continued", 0) + len(narrowed)
+                    continue
                 give_up = True
                 continue
             rank[blocked] = min(rank.values()) - 1

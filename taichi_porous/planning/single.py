@@ -16,7 +16,7 @@ from ..kernels import speed_profile as sp
 from ..runtime import Timer
 from ..scenario import Agent, Scenario
 from .field import FieldOptions, solve_field
-from .paths import Family, build_family
+from .paths import Family, arc_lengths, build_family, resample
 from .prediction import Slabs, mark_radius, slab_target, windows
 
 
@@ -185,6 +185,24 @@ def shared_family(ctx: Context, agent: Agent, state: AgentState, risk=None):
     true_idx = next(i for i, g in enumerate(goals) if np.allclose(g, agent.goal))
     own = shared.take(np.flatnonzero(shared.goal_index == true_idx)) if shared.size else shared
     return shared, own
+
+
+def continuation(ctx: Context, choice: Choice, t: float) -> Family:
+    """The rest of ``choice``'s path from where its UAV is at time t (s), as a one-candidate
+    family at the context's vertex spacing: a path the UAV can still fly from its state (it flies
+    it now, on its current heading, within the limits it was built to)."""
+    goal = int(choice.node_index[-1])
+    s0 = float(sp.arc_at(choice.arc_step, choice.node_times, choice.node_index, choice.arrival_time,
+                         np.array([t]))[0])
+    k = min(int(np.floor(s0 / choice.arc_step)) + 1, goal)
+    here = choice.positions(np.array([t]))
+    pts = np.concatenate([here, choice.vertices[k:goal + 1]])
+    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    if length <= 1e-9:
+        return Family.stationary(pts[-1])
+    v = resample(pts[None], max(int(np.ceil(length / ctx.arc_step)) + 1, 3))
+    length = float(np.nanmax(arc_lengths(v)))
+    return Family(v, np.array([length / (v.shape[1] - 1)]), np.array([length]), np.zeros(1, int))
 
 
 def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
