@@ -151,22 +151,27 @@ def test_flat_cells_converge_and_agree_with_spsolve(ratio):
 
 @pytest.mark.parametrize("planar", [False, True])
 def test_fused_small_levels_match_launches_per_level(planar):
-    """The one-launch cycle of the small levels (W visits included) does what the launches per
-    level do: the same iterations and the same solution up to float32 rounding."""
+    """The one-launch cycle of the small levels (W visits included), and of the whole hierarchy,
+    does what the launches per level do: the same iterations and the same solution up to float32
+    rounding."""
     grid, kappa, dirichlet = ref.obstacle_problem(96 if planar else 40, planar=planar)
     solver = poisson.solver_for(grid)
     mg = poisson._workspace(grid.ndim, solver.cells).mg
-    assert mg.fuse_max_cells > 0 and sum(lay.cells < mg.fuse_max_cells for lay in solver.levels) >= 3
+    assert sum(lay.cells < multigrid.FUSE_MAX_CELLS_CPU for lay in solver.levels) >= 3
+    assert solver.levels[0].cells <= multigrid.FUSE_WHOLE_MAX_CELLS_CPU
+    default = (mg.fuse_max_cells, mg.fuse_whole_max_cells)
     results = []
-    for fuse in (mg.fuse_max_cells, 0):
-        mg.fuse_max_cells = fuse
+    for fuse in ((multigrid.FUSE_MAX_CELLS_CPU, multigrid.FUSE_WHOLE_MAX_CELLS_CPU),
+                 (multigrid.FUSE_MAX_CELLS_CPU, 0), (0, 0)):
+        mg.fuse_max_cells, mg.fuse_whole_max_cells = fuse
         try:
             results.append(solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-8))
         finally:
-            mg.fuse_max_cells = multigrid.FUSE_MAX_CELLS_CPU
-    fused, per_level = results
-    assert fused.iterations == per_level.iterations
-    assert np.abs(fused.u - per_level.u).max() <= 1e-6
+            mg.fuse_max_cells, mg.fuse_whole_max_cells = default
+    *fused, per_level = results
+    for f in fused:
+        assert f.iterations == per_level.iterations
+        assert np.abs(f.u - per_level.u).max() <= 1e-6
 
 
 def test_one_thread_per_cell_loops(monkeypatch):

@@ -35,7 +35,8 @@ operator and can precondition CG.
 Loops. On CPUs a thread walks a row of the last grid axis (contiguous in memory, no index
 division per cell); on GPUs one thread per cell. On CPUs the levels under ``fuse_max_cells`` run
 their whole part of a cycle in one single-threaded launch: a W-cycle visits them often, and each
-launch costs more host time than their cells take (a 128 x 128 x 32 cycle: 238 launches -> 34).
+launch costs more host time than their cells take (a 128 x 128 x 32 cycle: 238 launches -> 34);
+with one or two threads a hierarchy of at most ``fuse_whole_max_cells`` cells runs whole so.
 """
 from dataclasses import dataclass
 
@@ -48,6 +49,7 @@ from ..grid import Grid
 GEOM = ti.types.vector(7, ti.i32)  # (offset, nx, ny, nz, stride_x, stride_y, stride_z)
 COARSEST_MAX_CELLS_PER_AXIS = 4
 FUSE_MAX_CELLS_CPU = 16384  # see Hierarchy.__init__
+FUSE_WHOLE_MAX_CELLS_CPU = 65536  # see Hierarchy.__init__
 SEMI_COARSENING_RATIO = 3.0  # see coarsened_axes
 # child offsets within a coarse cell, per dimension
 _OFFSETS = {2: tuple((i, j, 0) for i in (0, 1) for j in (0, 1)),
@@ -217,7 +219,14 @@ class Hierarchy:
         # CPU: levels under fuse_max_cells cells run as one single-threaded launch (see cycle): each
         # launch costs ~0.1 ms of host time, what one thread needs for ~2e4 cells. On a GPU one
         # thread would walk them far slower than a launch per level costs.
-        self.fuse_max_cells = FUSE_MAX_CELLS_CPU if runtime.ensure().arch in ("x64", "arm64") else 0
+        # With one or two threads a whole hierarchy of up to 65536 cells runs faster in one launch
+        # (measured: a 64 x 64 x 16 solve 49-54 -> 40 ms on 2 threads; on 1 thread the levels
+        # under 65536 cells of any grid fuse too, 365-389 -> 327 ms on 128 x 128 x 32); more
+        # threads keep the per-level launches above FUSE_MAX_CELLS_CPU (not measured there).
+        info = runtime.ensure()
+        cpu = info.arch in ("x64", "arm64")
+        self.fuse_max_cells = 0 if not cpu else (FUSE_WHOLE_MAX_CELLS_CPU + 1 if info.threads == 1 else FUSE_MAX_CELLS_CPU)
+        self.fuse_whole_max_cells = FUSE_WHOLE_MAX_CELLS_CPU if cpu and info.threads <= 2 else 0
 
     def fields(self) -> list:
         return [f for f in (self.e, self.r, self.c0, self.c1, self.c2, self.sink, self.mask) if f is not None]
@@ -478,7 +487,7 @@ class Hierarchy:
         if level == len(lv) - 1:
             self._coarse_solve(len(lv) - 1, self.coarse_sweeps)
             return
-        if lv[level].cells < self.fuse_max_cells:
+        if lv[level].cells < self.fuse_max_cells or (level == 0 and lv[0].cells <= self.fuse_whole_max_cells):
             # this level and all below in one launch: their work is less than the launches' cost
             self._small_cycle(level, int(from_zero), self.nu, self.gamma, self.w_min_cells, self.coarse_sweeps,
                               self.omega, self.nu > 0 and self.omega == 1.0)
