@@ -13,6 +13,9 @@ from .errors import InfeasibleError, InputError, SolverError
 ARCH = click.option("--arch", type=click.Choice(["auto", "cpu", "cuda", "vulkan"]), default=None,
                     help="Taichi backend (default: env TAICHI_POROUS_ARCH or auto = CUDA if present, else CPU).")
 PRECISION = click.option("--precision", type=click.Choice(["f32", "f64"]), default=None, help="Float precision.")
+FIELD_COARSEN = click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
+                             help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): "
+                                  "~N^3 x fewer unknowns; streamlines and paths still avoid the scenario grid's solid.")
 
 
 def _init(arch=None, precision=None):
@@ -230,9 +233,7 @@ def _summary(plan, report) -> str:
 @click.option("--address", default=None, help="Ray cluster to join (auto, ray://HOST:10001); default: a local instance.")
 @click.option("--workers", type=click.IntRange(1, 100000), default=None,
               help="Ray workers (default: one per CPU of the cluster, one Taichi thread each).")
-@click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
-              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): ~N^3 x fewer "
-                   "unknowns; streamlines and paths still avoid the scenario grid's solid.")
+@FIELD_COARSEN
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
@@ -419,9 +420,7 @@ def bench_trace(seeds, as_json, arch):
               help="Comma-separated: local, ray. With two, each N runs with both and the wall-time ratio is printed.")
 @click.option("--repeats", type=click.IntRange(1, 10), default=1, show_default=True,
               help="Plans per process; the last is reported, the first's wall time apart (first calls of Taichi).")
-@click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
-              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): ~N^3 x fewer "
-                   "unknowns; streamlines and paths still avoid the scenario grid's solid.")
+@FIELD_COARSEN
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
 def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, as_json, arch):
@@ -437,9 +436,7 @@ def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, a
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True)
 @click.option("--engines", default="local", show_default=True, help="Comma-separated: local, ray (as bench plan).")
-@click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
-              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): ~N^3 x fewer "
-                   "unknowns; streamlines and paths still avoid the scenario grid's solid.")
+@FIELD_COARSEN
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
 def bench_scale(agents, seed, update_interval, engines, field_coarsen, as_json, arch):
@@ -567,9 +564,7 @@ def surrogate_check(basis_path, scenario_paths, as_json, arch):
               type=click.Choice(["decentralized", "centralized", "sequential"]))
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=None)
 @click.option("--onboard", "onboard_agent", default=None, help="Replan this agent alone on one thread.")
-@click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
-              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): ~N^3 x fewer "
-                   "unknowns; streamlines and paths still avoid the scenario grid's solid.")
+@FIELD_COARSEN
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
 def profile_cmd(scenario_path, method, update_interval, onboard_agent, field_coarsen, as_json, arch):

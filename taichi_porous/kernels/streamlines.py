@@ -57,18 +57,22 @@ def _check(name: str, a, shape: tuple, dtype=None) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------- velocity
+@ti.func
+def _face_flux(kappa: ti.template(), u: ti.template(), I, axis: ti.template(), h):
+    """Darcy flux on the low face of cell I along ``axis``; faces 0 and n are walls (0)."""
+    f = 0.0
+    if 0 < I[axis] < kappa.shape[axis]:
+        a = I - ti.Vector.unit(3, axis, ti.i32)
+        du = ti.cast(u[I], ti.f64) - ti.cast(u[a], ti.f64)  # float64: u differs little per cell
+        f = -harmonic(kappa[a], kappa[I]) * ti.cast(du / h, float)
+    return f
+
+
 @ti.kernel
 def _face_flux_kernel(kappa: _ND3, u: _ND3, h: _V3, axis: ti.template(), flux: _ND3):
     """flux[I] on the low face of cell I along ``axis``; faces 0 and n are walls."""
-    e = ti.Vector.unit(3, axis, ti.i32)
-    n = kappa.shape[axis]
     for I in ti.grouped(flux):
-        f = 0.0
-        if 0 < I[axis] < n:
-            a = I - e
-            du = ti.cast(u[I], ti.f64) - ti.cast(u[a], ti.f64)  # float64: u differs little per cell
-            f = -harmonic(kappa[a], kappa[I]) * ti.cast(du / h[axis], float)
-        flux[I] = f
+        flux[I] = _face_flux(kappa, u, I, axis, h[axis])
 
 
 @ti.kernel
@@ -177,17 +181,6 @@ def _pack_kernel(src: _ND4, planar: ti.template(), dst: ti.types.ndarray(ndim=1)
         dst[(i * pad[1] + j) * pad[2] + k] = v * sign
         ti.atomic_max(vmax2, v.norm_sqr())
     return ti.sqrt(vmax2)
-
-
-@ti.func
-def _face_flux(kappa: ti.template(), u: ti.template(), I, axis: ti.template(), h):
-    """Darcy flux on the low face of cell I along ``axis`` (0 on the walls), as _face_flux_kernel."""
-    f = 0.0
-    if 0 < I[axis] < kappa.shape[axis]:
-        a = I - ti.Vector.unit(3, axis, ti.i32)
-        du = ti.cast(u[I], ti.f64) - ti.cast(u[a], ti.f64)
-        f = -harmonic(kappa[a], kappa[I]) * ti.cast(du / h, float)
-    return f
 
 
 @ti.kernel
@@ -540,7 +533,7 @@ class StreamlineTracer:
 
         velocity (nx, ny, nz, 3) cell-centred (any unit), or None for the one ``load_darcy`` loaded; solid
         (nx, ny, nz) bool, or on a grid of the same domain that splits each cell into a whole number
-        of cells per axis (a field solved on blocks stops at the fine solid); solid (nx, ny, nz) bool; seeds (M, 3) m;
+        of cells per axis (a field solved on blocks stops at the fine solid); seeds (M, 3) m;
         goal (3,) m and goal_radius m (in a planar problem only x, y count); step: RK4 arc step (m);
         max_length (m). Seeds are moved onto the plane when planar.
         """

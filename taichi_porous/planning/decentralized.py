@@ -113,6 +113,12 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         # shared information, so every agent can repeat it.
         shared, own = {}, {}
         continued = set()  # agents flying the rest of their last path this epoch (``continuation``)
+
+        def hold_course(a):  # a keeps to the rest of its last path (every agent can rebuild it)
+            shared[a.id] = own[a.id] = continuation(ctx, pieces[a.id][-1][2], t_u)
+            continued.add(a.id)
+            ctx.steering["continued"] = ctx.steering.get("continued", 0) + 1
+
         head = f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round"
         tasks = [FamilyTask(a, states[a.id]) for a in active]
         for a, (sh, ow) in zip(active, engine.families(ctx, tasks, lambda aid: say(f"{head} 1: field {aid}"))):
@@ -121,9 +127,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 # no new candidate from its state (typically: none turns off its heading within the
                 # limits): it keeps flying the rest of its last path, which every agent can rebuild
                 # (the last choice is a function of shared information like the family it came from)
-                shared[a.id] = own[a.id] = continuation(ctx, pieces[a.id][-1][2], t_u)
-                continued.add(a.id)
-                ctx.steering["continued"] = ctx.steering.get("continued", 0) + 1
+                hold_course(a)
         with ctx.timer.phase("aggregation"):
             ctx.occupancy.reset()
             ctx.occupancy.track(ctx.slabs.index(t_u), risk_end_slab)  # the window every risk field reads
@@ -284,9 +288,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     if not narrowed:
                         break
                     for a in narrowed:
-                        shared[a.id] = own[a.id] = continuation(ctx, pieces[a.id][-1][2], t_u)
-                        continued.add(a.id)
-                    ctx.steering["continued"] = ctx.steering.get("continued", 0) + len(narrowed)
+                        hold_course(a)
                     continue
                 give_up = True
                 continue

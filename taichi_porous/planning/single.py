@@ -15,7 +15,7 @@ from ..kernels import occupancy as occ
 from ..kernels import speed_profile as sp
 from ..runtime import Timer
 from ..scenario import Agent, Scenario
-from .field import FieldOptions, solve_field
+from .field import FieldOptions, field_grid, solve_field
 from .paths import Family, arc_lengths, build_family, resample
 from .prediction import Slabs, mark_radius, slab_target, windows
 
@@ -158,7 +158,7 @@ def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int 
         ctx.warm_starts[key] = f.u.astype(np.float32)
     if ctx.inspect and agent.id not in ctx.inspection:
         kz = int(f.grid.cell_of(start)[2])
-        fx, fy = (n // m for n, m in zip(ctx.grid.shape[:2], f.grid.shape[:2]))  # field cells -> grid cells
+        fx, fy, _ = field_grid(ctx.grid, o.field)[1]  # grid cells per field cell
         pressure = np.repeat(np.repeat(f.u[:, :, kz], fx, axis=0), fy, axis=1)
         ctx.inspection[agent.id] = {"pressure_slice": pressure, "slice_z": float(start[2]),
                                     "streamlines": f.lines.points.copy(), "prediction": None}
