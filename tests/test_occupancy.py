@@ -189,8 +189,8 @@ def test_forbidden_excludes_own_marks(planar):
 def test_memory_and_overflow_guard():
     grid = _grid(True)
     occ = Occupancy(grid, K)
-    assert occ.memory_bytes() == K * grid.cells * (2 + 1) + 32 + 4 * grid.cells
-    assert Occupancy(grid, K, count_dtype="int32").memory_bytes() == K * grid.cells * (4 + 1) + 32 + 4 * grid.cells
+    assert occ.memory_bytes() == K * grid.cells * (2 + 1) + 32 + K * 6 * 4 + 4 * grid.cells
+    assert Occupancy(grid, K, count_dtype="int32").memory_bytes() == K * grid.cells * (4 + 1) + 32 + K * 6 * 4 + 4 * grid.cells
     occ._added = occ.max_agents  # as if 32767 agents were in: one more must be refused
     with pytest.raises(OverflowError):
         occ.add_scratch()

@@ -1,5 +1,6 @@
 """Candidate paths: arc-length resampling, curvature smoothing, de-duplication (numpy only)."""
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from taichi_porous.planning import paths
@@ -122,3 +123,13 @@ def test_smoothing_flattens_a_dive_onto_the_goal():
     assert ok.all()
     assert paths.slope(out).max() <= 0.25 and paths.turn_curvature(out).max() <= 0.04
     assert np.allclose(out[0, [0, -1]], v[0, [0, -1]])
+
+
+@pytest.mark.parametrize("sigma", [0.5, 3.0, 7.0, 9.0, 40.0])
+def test_gaussian_filter_matches_scipy_narrow_and_wide(sigma):
+    """The smoothing filter (direct when narrow, by FFT when wide) is scipy's nearest-mode Gaussian."""
+    from scipy.ndimage import gaussian_filter1d
+
+    v = _zigzag(c=3, s=300, seed=2)
+    expected = gaussian_filter1d(v, sigma, axis=1, mode="nearest")
+    np.testing.assert_allclose(paths._gaussian_filter(v, sigma), expected, rtol=0, atol=1e-12 * np.abs(v).max())

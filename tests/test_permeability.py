@@ -57,3 +57,24 @@ def test_harmonic_face_mean():
     # equal cells keep their value, one near-solid cell blocks the face, 0/0 is 0 (no NaN)
     np.testing.assert_allclose(out, [1.0, 2e-4 / 1.0001, 0.0, 2.0, 0.0], rtol=1e-12)
     assert out[1] < 2 * a[1]  # bounded by twice the smaller
+
+
+@pytest.mark.parametrize("shape,factors,power", [((8, 6, 1), (2, 2, 1), 2.0), ((8, 6, 4), (2, 3, 2), 1.5),
+                                                 ((8, 6, 4), (4, 1, 4), 2.0)])
+@pytest.mark.parametrize("with_risk", [True, False])
+def test_blocks_are_the_geometric_mean_of_their_cells(shape, factors, power, with_risk):
+    """The fused block permeability equals numpy's formula, log-averaged over each block, in 2D and 3D."""
+    rng = np.random.default_rng(1)
+    solid = rng.random(shape) < 0.25
+    risk = np.where(rng.random(shape) < 0.5, 0.0, rng.random(shape)).astype(np.float32) if with_risk else None
+    fine = np.where(solid, 2e-4, 5e-3 + (1 - 5e-3) * (1 - (risk if with_risk else 0.0)) ** power)
+    (nx, ny, nz), (fx, fy, fz) = shape, factors
+    expected = np.exp(np.log(fine).reshape(nx // fx, fx, ny // fy, fy, nz // fz, fz).mean(axis=(1, 3, 5)))
+    kappa = perm.permeability(risk, solid, kappa_solid=2e-4, kappa_min=5e-3, power=power, factors=factors)
+    assert kappa.shape == (nx // fx, ny // fy, nz // fz) and kappa.dtype == runtime.np_real()
+    np.testing.assert_allclose(kappa, expected, rtol=2e-6)
+
+
+def test_rejects_blocks_that_do_not_divide_the_grid():
+    with pytest.raises(ValueError, match="factors"):
+        perm.permeability(None, np.zeros((6, 4, 1), bool), factors=(4, 2, 1))

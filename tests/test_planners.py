@@ -74,7 +74,6 @@ def test_emergency_landing_experiment():
     assert p.status == "solved", p.failures
     assert report.ok, verify.format_report(report)
     lander = p.agent("uav2")
-    t = p.time
     ev = s.events[0]
     at = int(round(ev.at / s.time_step))
     assert lander.positions[-1, 2] == pytest.approx(s.domain.min[2])

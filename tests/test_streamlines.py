@@ -340,3 +340,30 @@ def test_padded_nodes_reproduce_the_sampler_with_scipy(planar):
     ref = RegularGridInterpolator(axes, values.astype(np.float64))(p[:, : grid.ndim])
     got = tracer.sample(vel, p)
     np.testing.assert_allclose(got[:, : grid.ndim], ref[:, : grid.ndim], rtol=1e-4, atol=1e-5)
+
+
+def test_a_read_only_solid_is_uploaded_once_and_a_new_one_replaces_it():
+    """The tracer keeps a read-only solid loaded between traces (a planner's map), and a writeable or
+    another array is uploaded again: the trace always stops at the solid it is given."""
+    grid = Grid.from_bounds((0.0, 0.0, 0.0), (3.0, 1.5, 0.0), cells=(24, 12, 1))
+    east = np.zeros((*grid.shape, 3), np.float32)
+    east[..., 0] = 1.0
+    tracer = sl.tracer_for(grid, 400)
+
+    def stop_x(solid):
+        lines = tracer.trace(east, solid, [[0.5, 0.75, 0.0]], [2.9, 0.75, 0.0], 0.05, 0.02, 10.0)
+        return lines.status[0], float(lines.points[0, lines.count[0] - 1, 0])
+
+    walls = []
+    for column in (13, 18):
+        w = np.zeros(grid.shape, bool)
+        w[column] = True
+        w.flags.writeable = False
+        walls.append(w)
+    assert stop_x(walls[0])[0] == sl.HIT_SOLID and stop_x(walls[0])[1] < 1.625
+    assert stop_x(walls[1])[1] > 2.0  # another read-only array replaces the loaded one
+    assert stop_x(walls[0])[1] < 1.625
+    free = np.zeros(grid.shape, bool)
+    assert stop_x(free)[0] == sl.REACHED
+    free[13] = True  # a writeable array is uploaded on every trace: changes in place count
+    assert stop_x(free)[1] < 1.625

@@ -182,7 +182,7 @@ def test_speed_min_allows_exactly_the_chord_of_a_turn_at_v_min(speed_factor, pas
     """A full-rate turn (omega_max = 1 rad/s) on a circle of radius v_min / omega_max: flown at v_min
     its sampled chords are v_min dt sinc(omega dt / 2) long (4e-4 short of the arc) and pass; the same
     circle flown 0.1 % slower (lower turn rate, legal) falls below that floor and fails speed_min only."""
-    v, omega, r = 0.5, 1.0, 0.5
+    v, r = 0.5, 0.5  # omega_max = v / r = 1 rad/s, the scenario default
     a = {"id": "arc", "start": [0.0, -r, 0.0], "goal": [0.0, r, 0.0]}
     scn = make_scenario([a], obstacles=[])
     t = time_base(10.0, 0.1)

@@ -15,7 +15,8 @@ the sphere may go either way: margins belong in ``radius``.
 
 Marking runs one thread per (candidate, vertex): it scans the K windows, then walks the (i, j)
 columns of its ball, writing one contiguous run of z cells per column for each active slab. The
-box of everything marked is kept, so ``add_scratch`` and ``clear_scratch`` touch only that box.
+box of everything marked is kept, and the box of each slab's marks, so ``add_scratch`` and
+``clear_scratch`` touch only those.
 
 Memory is O(K * cells) whatever the number of agents: one count grid ``count[k, i, j, l]`` (int16
 by default: exact while at most 32767 agents are added, which ``add_scratch`` enforces) and one
@@ -58,6 +59,9 @@ class Occupancy:
         # Box of what the scratch holds: [k0, k1, i0, i1, j0, j1, l0, l1] (inclusive), so that
         # adding and clearing touch only that box, not the whole K x cells grid.
         self.box = ti.field(ti.i32, shape=8)
+        # and per slab [i0, i1, j0, j1, l0, l1]: a set is a worm whose slabs hold short stretches of
+        # it, so the per-slab boxes hold several times fewer cells than K x the whole box
+        self.slab_box = ti.field(ti.i32, shape=(self.slabs, 6))
         # cells' number of slabs held in the tracked window [track[0], track[1]) (``track``), kept
         # by _add, so that ``occupied_fraction`` of that window reads one grid, not K of them
         self.held = ti.field(ti.i32, shape=grid.shape)
@@ -73,9 +77,9 @@ class Occupancy:
 
     # ------------------------------------------------------------------ host API
     def memory_bytes(self) -> int:
-        """Device bytes held: count grid + scratch + box + held slabs per cell."""
+        """Device bytes held: count grid + scratch + boxes + held slabs per cell."""
         n = self.slabs * self.grid.cells
-        return n * self._count_itemsize + n + 8 * 4 + 4 * self.grid.cells
+        return n * self._count_itemsize + n + 8 * 4 + self.slabs * 6 * 4 + 4 * self.grid.cells
 
     def reset(self) -> None:
         """Zero the counts and the scratch (the tracked window stays, with nothing held)."""
@@ -223,12 +227,27 @@ class Occupancy:
         return verts, cnt, arcs
 
     def _empty_box(self) -> None:
-        self.box.from_numpy(np.array([_BIG, -1] * 4, np.int32))
+        self._reset_boxes()
 
     def _box(self):
         """Inclusive box (k0, k1, i0, i1, j0, j1, l0, l1) of the marks, or None if nothing is marked."""
-        b = self.box.to_numpy()
+        b = self._read_box()
         return None if b[1] < b[0] else tuple(int(v) for v in b)
+
+    # one launch each (a field's to_numpy / from_numpy costs ~10 x more, and these run per mark)
+    @ti.kernel
+    def _reset_boxes(self):
+        for k in range(self.slabs):
+            for a in ti.static(range(3)):
+                self.slab_box[k, 2 * a] = _BIG
+                self.slab_box[k, 2 * a + 1] = -1
+        for a in range(4):
+            self.box[2 * a] = _BIG
+            self.box[2 * a + 1] = -1
+
+    @ti.kernel
+    def _read_box(self) -> ti.types.vector(8, ti.i32):
+        return ti.Vector([self.box[a] for a in ti.static(range(8))])
 
     # ------------------------------------------------------------------ kernels
     @ti.func
@@ -283,6 +302,9 @@ class Occupancy:
                     ti.atomic_max(self.box[5], j1)
                     ti.atomic_min(self.box[6], l0)
                     ti.atomic_max(self.box[7], l1)
+                    for k in range(k0, k1 + 1):
+                        if self._slab_active(win, c, k, s, ds):
+                            self._grow_slab_box(k, i0, i1, j0, j1, l0, l1)
                     for i, j in ti.ndrange((i0, i1 + 1), (j0, j1 + 1)):
                         dx = o[0] + (i + 0.5) * h[0] - x[0]
                         dy = o[1] + (j + 0.5) * h[1] - x[1]
@@ -298,15 +320,30 @@ class Occupancy:
                                         # Every writer stores 1: the race is benign.
                                         self.scratch[k, i, j, l] = ti.u8(1)
 
+    @ti.func
+    def _grow_slab_box(self, k, i0, i1, j0, j1, l0, l1):
+        ti.atomic_min(self.slab_box[k, 0], i0)
+        ti.atomic_max(self.slab_box[k, 1], i1)
+        ti.atomic_min(self.slab_box[k, 2], j0)
+        ti.atomic_max(self.slab_box[k, 3], j1)
+        ti.atomic_min(self.slab_box[k, 4], l0)
+        ti.atomic_max(self.slab_box[k, 5], l1)
+
+    @ti.func
+    def _in_slab_box(self, k, i, j) -> bool:
+        return (self.slab_box[k, 0] <= i <= self.slab_box[k, 1]) and (self.slab_box[k, 2] <= j <= self.slab_box[k, 3])
+
     @ti.kernel
     def _add(self, sign: ti.i32, t0: ti.i32, t1: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32,
              j0: ti.i32, j1: ti.i32, l0: ti.i32, l1: ti.i32):
-        # Parallel over (k, i, j) columns, a contiguous serial run over l: each count cell has one
-        # writer, so a plain read-modify-write; held (per cell, over the slabs [t0, t1)) is shared
-        # by the slabs, so atomic.
+        # Parallel over (k, i, j) columns of the box, skipping those outside slab k's box, a
+        # contiguous serial run over l: each count cell has one writer, so a plain
+        # read-modify-write; held (per cell, over the slabs [t0, t1)) is shared by the slabs, so atomic.
         for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
+            if not self._in_slab_box(k, i, j):
+                continue
             tracked = t0 <= k < t1
-            for l in range(l0, l1 + 1):
+            for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
                 old = ti.cast(self.count[k, i, j, l], ti.i32)
                 c = old + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
                 self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
@@ -317,8 +354,9 @@ class Occupancy:
     def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32,
                l0: ti.i32, l1: ti.i32):
         for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
-            for l in range(l0, l1 + 1):
-                self.scratch[k, i, j, l] = ti.u8(0)
+            if self._in_slab_box(k, i, j):
+                for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
+                    self.scratch[k, i, j, l] = ti.u8(0)
 
     @ti.kernel
     def _forbidden(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),

@@ -455,6 +455,7 @@ class StreamlineTracer:
         self._vel = ti.Vector.ndarray(3, real, int(np.prod(pad)))  # flat and padded, see _pack_kernel
         self._pad = ti.Vector(pad, ti.i32)
         self._solid = ti.ndarray(ti.u8, grid.cells)
+        self._solid_source = None  # the read-only array self._solid holds, if any
         self._n = ti.Vector(grid.shape, ti.i32)
         self._lo = ti.Vector(grid.origin)
         self._h = ti.Vector(grid.spacing)
@@ -550,9 +551,11 @@ class StreamlineTracer:
         if solid.ndim != 3 or any(s < n or s % n for s, n in zip(solid.shape, grid.shape)):
             raise ValueError(f"solid: shape {solid.shape}, expected {grid.shape} or a whole multiple of it per axis")
         v_floor = stall_relative * self._load_velocity(velocity)
-        if self._solid.shape[0] != solid.size:
-            self._solid = ti.ndarray(ti.u8, solid.size)
-        self._solid.from_numpy(np.ascontiguousarray(solid, dtype=np.uint8).reshape(-1))
+        if solid is not self._solid_source:  # a read-only array is uploaded once (a planner's map)
+            if self._solid.shape[0] != solid.size:
+                self._solid = ti.ndarray(ti.u8, solid.size)
+            self._solid.from_numpy(np.ascontiguousarray(solid, dtype=np.uint8).reshape(-1))
+            self._solid_source = None if solid.flags.writeable else solid
         fine_h = np.asarray(grid.spacing) * np.asarray(grid.shape) / np.asarray(solid.shape)
         m = len(seeds)
         if self._host_output:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SolverError
-from ..grid import Grid, block_mean
+from ..grid import Grid
 from ..kernels import permeability as perm
 from ..kernels import poisson, streamlines
 
@@ -87,11 +87,9 @@ def problem(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: Fiel
     """(kappa, dirichlet int8) of one agent's Darcy problem on ``field_grid(grid, options)``; solid
     and risk are on ``grid``. A field cell's permeability is the geometric mean of its cells'
     (the usual upscaling of a heterogeneous medium: a block half solid conducts ~1 % of a free one)."""
-    kappa = perm.permeability(risk, solid, kappa_solid=options.kappa_solid, kappa_min=options.kappa_min,
-                              power=options.risk_power)
     fgrid, factors = field_grid(grid, options)
-    if factors != (1, 1, 1):
-        kappa = np.exp(block_mean(np.log(kappa), factors)).astype(kappa.dtype)
+    kappa = perm.permeability(risk, solid, kappa_solid=options.kappa_solid, kappa_min=options.kappa_min,
+                              power=options.risk_power, factors=factors)
     return kappa, dirichlet_mask(fgrid, start, goal, ball_radius(fgrid, options))
 
 
@@ -131,7 +129,11 @@ def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float
     kappa, dirichlet = problem(grid, solid, start, goal, risk, options)
     result = potential(grid, solid, start, goal, options=options, kappa=kappa, dirichlet=dirichlet, x0=x0)
     step = 0.5 * min(fgrid.spacing[: fgrid.ndim])
-    max_points = int(np.ceil(max_length / step)) + 8
+    # the length cap stops a streamline first; the point budget is rounded up to 2 values per
+    # octave, so that agents of different deadlines share a few cached tracers (a new one per
+    # agent allocated its buffers and uploaded the solid again)
+    needed = int(np.ceil(max_length / step)) + 8
+    max_points = int(np.ceil(2.0 ** (np.ceil(2.0 * np.log2(needed)) / 2.0)))
     start_pt = np.asarray(start, float)
     goal_pt = np.asarray(goal, float)
     if grid.planar:

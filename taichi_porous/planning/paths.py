@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
+from scipy.signal import fftconvolve
 
 from ..grid import Grid
 
@@ -167,9 +168,21 @@ def _gaussian(v: np.ndarray, sigma_vertices: float, heading) -> np.ndarray:
         bent = v.copy()
         bent[:, : m + 1] = w * (v[:, :1] + heading[None, None, :] * k * ds) + (1 - w) * v[:, : m + 1]
         pad[:, n_end:n_end + p] = bent
-    out = gaussian_filter1d(pad, sigma_vertices, axis=1, mode="nearest")[:, n_end:n_end + p]
+    out = _gaussian_filter(pad, sigma_vertices)[:, n_end:n_end + p]
     t = np.linspace(0.0, 1.0, p)[None, :, None]
     return out + (v[:, :1] - out[:, :1]) * (1 - t) + (v[:, -1:] - out[:, -1:]) * t
+
+
+def _gaussian_filter(x: np.ndarray, sigma: float) -> np.ndarray:
+    """``gaussian_filter1d(x, sigma, axis=1, mode="nearest")`` of (C, S, 3) ``x``: the same kernel
+    (truncated at 4 sigma), by FFT once it is wide (a direct sum costs S x 8 sigma per value, and
+    the widest smoothing spans hundreds of vertices)."""
+    r = int(4.0 * sigma + 0.5)
+    if r <= 32:
+        return gaussian_filter1d(x, sigma, axis=1, mode="nearest")
+    w = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    padded = np.pad(x, ((0, 0), (r, r), (0, 0)), mode="edge")
+    return fftconvolve(padded, (w / w.sum())[None, :, None], mode="valid", axes=1)
 
 
 def turn_onto(v: np.ndarray, heading, radius: float) -> tuple[np.ndarray, np.ndarray]:

@@ -119,6 +119,7 @@ class Context:
             # pad by half a vertex spacing (points between vertices) plus the chord sagitta
             sag = max(a.v_max * a.omega_max for a in scenario.agents) * scenario.time_step**2 / 4.0
             solid = obstacles.solid_mask(scenario, grid, extra_radius=0.5 * arc_step + sag)
+            solid.flags.writeable = False  # shared by every agent (kernels keep a read-only map uploaded)
         radius = max(mark_radius(scenario.separation, arc_step, a.v_max, a.omega_max, scenario.time_step)
                      for a in scenario.agents)
         with timer.phase("allocate"):
