@@ -30,6 +30,16 @@ def test_resample_is_uniform_and_keeps_endpoints():
     assert np.allclose(out[0, -1], v[0, -1])
 
 
+@pytest.mark.parametrize("count", [2, 57, 400])
+def test_resample_without_padding_agrees_with_the_padded_path(count):
+    """Rows using every vertex take a faster path; a NaN column appended (the general path, the same
+    lines) gives the same vertices, repeated points (zero-length segments) included."""
+    v = _zigzag(c=5, s=60, seed=3)
+    v[2, 10:13] = v[2, 10]  # a UAV line with a repeated point
+    padded = np.concatenate([v, np.full((5, 1, 3), np.nan)], axis=1)
+    np.testing.assert_allclose(paths.resample(v, count), paths.resample(padded, count), rtol=0, atol=1e-9)
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 10_000), st.floats(0.5, 3.0))
 def test_smoothing_reaches_curvature_limit(seed, kmax):

@@ -97,6 +97,23 @@ def test_bench_scale_rows_and_growth_exponent():
     assert np.isfinite(r["growth_exponent"])
 
 
+def test_bench_fleets_above_the_reference_keep_departure_rate_and_slab_length_and_errors_are_rows():
+    """Past the city's reference fleet the departure window grows with N and the slabs keep the
+    reference length; a fleet that cannot be placed comes back as an error row, not a crash."""
+    from taichi_porous.bench import plan as bench_plan
+
+    city = dict(bench_plan.SCALE_CITY, cells=(32, 32, 8), reference=(1, 6.0))
+    assert bench_plan.city_for(1, city)[0]["departure_window"] == 120.0 and bench_plan.city_for(1, city)[1] is None
+    assert bench_plan.city_for(3, city) == ({**bench_plan.city_for(1, city)[0], "departure_window": 360.0}, 6.0)
+    r = bench_plan.run([3], seed=1, city=city)
+    row = r["rows"][0]
+    assert row["status"] in ("solved", "infeasible") and row["departure_window"] == 360.0
+    assert row["slab_seconds"] <= 6.0 and row["slabs"] > 64
+    cramped = dict(city, size=(150.0, 150.0, 120.0), towers=0, departure_window=0.0, reference=None)
+    row = bench_plan.run([40], seed=1, city=cramped)["rows"][0]
+    assert row["status"] == "error" and "cannot place 40 agents" in row["failures"][0]
+
+
 def test_bench_plan_engines_and_repeats_report_ratio_and_first_call():
     """Two engines on one small city: a row per (N, engine), the wall ratio, and with repeats the
     first plan's wall time apart; the same scenario gives the same outcome on both engines."""

@@ -6,10 +6,12 @@ the growth exponent of wall time in N (least squares in log-log)."""
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing as mp
 import queue
 import sys
 import time
+from dataclasses import replace
 
 from ..resources import peak_rss_bytes
 
@@ -18,9 +20,22 @@ from ..resources import peak_rss_bytes
 # the airspace on arrival (it lands at its vertiport): at t = 0 no agent starts inside the slab-0
 # prediction set of another (v_max x slab + radius, ~50 m here), which no plan could avoid.
 _TRAFFIC = {"start_spacing": 80.0, "after_arrival": "remove"}
-PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0), "departure_window": 60.0, **_TRAFFIC}
+# Above "reference" agents a city keeps its departure rate (the window grows with N: 1000 UAVs
+# cannot leave one square kilometre within a minute, 80 m apart) and the slab length its reference
+# fleet gets (a longer horizon in the default 64 slabs would coarsen every prediction set).
+PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0), "departure_window": 60.0, **_TRAFFIC,
+             "reference": (100, 3.0)}  # agents, slab s
 SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers": 48, "departure_window": 120.0,
-              **_TRAFFIC}
+              **_TRAFFIC, "reference": (300, 6.0)}
+
+
+def city_for(agents: int, city: dict) -> tuple[dict, float | None]:
+    """(``random_city`` arguments for ``agents`` in ``city``, slab length (s) to keep or None)."""
+    args = dict(city)
+    ref = args.pop("reference", None)
+    if ref is None or agents <= ref[0]:
+        return args, None
+    return {**args, "departure_window": args["departure_window"] * agents / ref[0]}, ref[1]
 
 
 def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, field_coarsen, out) -> None:
@@ -30,19 +45,23 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
     from .scenarios import random_city
 
     runtime.init(arch or "cpu")
-    s = scenario.from_dict(random_city(agents, seed, **city))
     row = {"agents": agents, "seed": seed, "engine": engine_name}
     engine = engine_for(engine_name)
     t0 = time.perf_counter()
     try:
+        args, slab_seconds = city_for(agents, city)
+        s = scenario.from_dict(random_city(agents, seed, **args))
+        options = _planner_options(32, update_interval, 0.1, field_coarsen=field_coarsen)
+        if slab_seconds:
+            options = replace(options, slab_count=max(64, int(math.ceil(s.horizon / slab_seconds))))
+            row["departure_window"] = args["departure_window"]
         if engine_name != "local":
             engine.start()  # Ray and its workers, timed apart from planning
             row["engine_start_seconds"] = time.perf_counter() - t0
         walls = []
         for _ in range(repeats):  # the first pays Taichi's first calls (compile or cache load), here and in workers
             t0 = time.perf_counter()
-            plan, report, _ = run_plan(s, "decentralized", _planner_options(32, update_interval, 0.1, field_coarsen=field_coarsen), None,
-                                       engine=engine)
+            plan, report, _ = run_plan(s, "decentralized", options, None, engine=engine)
             walls.append(time.perf_counter() - t0)
     except Exception as exc:  # reported as a row: the other N still run
         out.put({**row, "status": "error", "arrived": 0, "verified": False,
@@ -59,6 +78,7 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
              "arrived": sum(a.arrived_at is not None for a in plan.agents),
              "verified": report.ok, "wall_seconds": walls[-1], "phases": phases,
              "solves": plan.metrics["solver"]["solves"], "steering": plan.metrics.get("steering"),
+             "slabs": plan.metrics["slabs"], "slab_seconds": plan.metrics["slab_seconds"],
              "peak_rss_mb": peak_rss_bytes() / 2**20,  # this process only (not Ray's workers)
              "failures": [f["reason"] for f in plan.failures][:3]})
 

@@ -51,7 +51,9 @@ def random_city(agents: int, seed: int = 0, cells=(128, 128, 32), size=(1000.0, 
 
     spacing = 3 * separation if start_spacing is None else float(start_spacing)
     gap = spacing / v[0]  # s for the earlier of two close starts to leave at v_min
-    starts, departures, out = [], [], []
+    starts = np.zeros((agents, 3))
+    departures = np.zeros(agents)
+    out = []
     tries = 0
     while len(out) < agents:
         tries += 1
@@ -62,10 +64,11 @@ def random_city(agents: int, seed: int = 0, cells=(128, 128, 32), size=(1000.0, 
         t0 = float(np.round(rng.uniform(0.0, departure_window) * 2) / 2) if departure_window > 0 else 0.0
         if np.linalg.norm(np.subtract(s, g)) < 0.3 * sx:
             continue
-        if any(np.linalg.norm(np.subtract(s, q)) < spacing and abs(t0 - t) < gap for q, t in zip(starts, departures)):
+        n = len(out)
+        if np.any((np.linalg.norm(starts[:n] - s, axis=1) < spacing) & (np.abs(departures[:n] - t0) < gap)):
             continue
-        starts.append(s)
-        departures.append(t0)
+        starts[n] = s
+        departures[n] = t0
         dist = float(np.linalg.norm(np.subtract(s, g)))
         agent = {"id": f"u{len(out)}", "start": s, "goal": g, "v_min": v[0], "v_max": v[1],
                  "omega_max": omega, "climb_max": 4.0,

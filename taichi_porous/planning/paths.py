@@ -83,6 +83,8 @@ def resample(polylines: np.ndarray, count: int) -> np.ndarray:
 
     One batched searchsorted over all rows (rows are offset so they never interleave)."""
     c, s, _ = polylines.shape
+    if s >= 2 and not np.isnan(polylines[..., 0]).any():
+        return _resample_dense(polylines, count)
     cum = arc_lengths(polylines)
     total = np.nanmax(cum, axis=1)
     valid = np.isfinite(cum)
@@ -103,6 +105,28 @@ def resample(polylines: np.ndarray, count: int) -> np.ndarray:
     flat = polylines.reshape(-1, 3)
     out = flat[i0] * (1 - w) + flat[i0 + 1] * w
     out[:, -1] = flat[row0[:, 0] + np.maximum(valid.sum(1) - 1, 0)]
+    return out
+
+
+def _resample_dense(polylines: np.ndarray, count: int) -> np.ndarray:
+    """``resample`` of (C, S >= 2, 3) polylines without padding (every row uses all S vertices):
+    the smoothing resamples these at every filter width, and the padding logic cost ~20 %."""
+    c, s, _ = polylines.shape
+    d = np.diff(polylines, axis=1)
+    cum = np.zeros((c, s))
+    np.cumsum(np.sqrt(np.einsum("cpk,cpk->cp", d, d)), axis=1, out=cum[:, 1:])
+    total = cum[:, -1]
+    targets = np.linspace(0.0, 1.0, count)[None, :] * total[:, None]
+    offset = (np.arange(c) * (2.0 * total.max() + 10.0))[:, None]  # rows never interleave
+    row0 = (np.arange(c) * s)[:, None]
+    i = np.searchsorted((cum + offset).ravel(), (targets + offset).ravel(), side="right").reshape(c, count) - 1 - row0
+    np.clip(i, 0, s - 2, out=i)
+    a = np.take_along_axis(cum, i, 1)
+    b = np.take_along_axis(cum, i + 1, 1)
+    w = np.clip((targets - a) / np.maximum(b - a, 1e-15), 0.0, 1.0)[..., None]
+    flat = polylines.reshape(-1, 3)
+    out = flat[i + row0] * (1 - w) + flat[i + row0 + 1] * w
+    out[:, -1] = polylines[:, -1]
     return out
 
 
@@ -154,7 +178,8 @@ def _gaussian(v: np.ndarray, sigma_vertices: float, heading) -> np.ndarray:
     n = int(np.ceil(4 * sigma_vertices)) + 1
     c, p, _ = v.shape
     n_end = min(n, p - 1)
-    pad = np.pad(v, ((0, 0), (n_end, n_end), (0, 0)), mode="reflect", reflect_type="odd")
+    # point reflection about each end (np.pad's odd "reflect", without its per-call overhead)
+    pad = np.concatenate([2 * v[:, :1] - v[:, n_end:0:-1], v, 2 * v[:, -1:] - v[:, -2:-n_end - 2:-1]], axis=1)
     if heading is not None:
         ds = np.linalg.norm(v[:, 1] - v[:, 0], axis=-1)[:, None, None]
         back = np.arange(n_end, 0, -1)[None, :, None]
