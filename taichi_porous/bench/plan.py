@@ -76,7 +76,8 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
         row["first_wall_seconds"] = walls[0]
     out.put({**row, "status": plan.status,
              "arrived": sum(a.arrived_at is not None for a in plan.agents),
-             "verified": report.ok, "wall_seconds": walls[-1], "phases": phases,
+             "verified": report.ok, "failed_checks": [c.name for c in report.checks if not c.ok],
+             "wall_seconds": walls[-1], "phases": phases,
              "solves": plan.metrics["solver"]["solves"], "steering": plan.metrics.get("steering"),
              "slabs": plan.metrics["slabs"], "slab_seconds": plan.metrics["slab_seconds"],
              "peak_rss_mb": peak_rss_bytes() / 2**20,  # this process only (not Ray's workers)
