@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
-from scipy.signal import fftconvolve
+from scipy import fft
 
 from ..grid import Grid
 
@@ -207,7 +207,10 @@ def _gaussian_filter(x: np.ndarray, sigma: float) -> np.ndarray:
         return gaussian_filter1d(x, sigma, axis=1, mode="nearest")
     w = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
     padded = np.pad(x, ((0, 0), (r, r), (0, 0)), mode="edge")
-    return fftconvolve(padded, (w / w.sum())[None, :, None], mode="valid", axes=1)
+    # the "valid" part of the linear convolution, by scipy.fft (scipy.signal costs ~50 MB to import)
+    n = fft.next_fast_len(padded.shape[1] + w.size - 1, real=True)
+    full = fft.irfft(fft.rfft(padded, n, axis=1) * fft.rfft(w / w.sum(), n)[None, :, None], n, axis=1)
+    return full[:, w.size - 1:padded.shape[1]]
 
 
 def turn_onto(v: np.ndarray, heading, radius: float) -> tuple[np.ndarray, np.ndarray]:
