@@ -114,8 +114,3 @@ class Grid:
         spacing = tuple(h * 2 if hv else h for h, hv in zip(self.spacing, halve))
         return Grid(self.origin, spacing, shape)
 
-
-def block_mean(a: np.ndarray, factors) -> np.ndarray:
-    """(nx, ny, nz) -> (nx / fx, ny / fy, nz / fz): the mean of each block of ``factors`` cells."""
-    (nx, ny, nz), (fx, fy, fz) = a.shape, factors
-    return a.reshape(nx // fx, fx, ny // fy, fy, nz // fz, fz).mean(axis=(1, 3, 5))

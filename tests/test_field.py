@@ -9,12 +9,12 @@ import pytest
 from taichi_porous import scenario
 from taichi_porous.bench.scenarios import random_city
 from taichi_porous.cli import _planner_options, run_plan
-from taichi_porous.grid import Grid, block_mean
+from taichi_porous.grid import Grid
 from taichi_porous.planning.field import FieldOptions, field_grid, solve_field
 from taichi_porous.planning.paths import in_solid
 from taichi_porous.planning.single import AgentState, Context, shared_family
 
-from conftest import SCENARIOS
+from conftest import SCENARIOS, block_mean
 
 
 @pytest.mark.parametrize("planar", [False, True])

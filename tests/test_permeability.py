@@ -6,6 +6,8 @@ import taichi as ti
 from taichi_porous import runtime
 from taichi_porous.kernels import permeability as perm
 
+from conftest import block_mean
+
 
 def test_formula_against_numpy():
     rng = np.random.default_rng(0)
@@ -68,10 +70,9 @@ def test_blocks_are_the_geometric_mean_of_their_cells(shape, factors, power, wit
     solid = rng.random(shape) < 0.25
     risk = np.where(rng.random(shape) < 0.5, 0.0, rng.random(shape)).astype(np.float32) if with_risk else None
     fine = np.where(solid, 2e-4, 5e-3 + (1 - 5e-3) * (1 - (risk if with_risk else 0.0)) ** power)
-    (nx, ny, nz), (fx, fy, fz) = shape, factors
-    expected = np.exp(np.log(fine).reshape(nx // fx, fx, ny // fy, fy, nz // fz, fz).mean(axis=(1, 3, 5)))
+    expected = np.exp(block_mean(np.log(fine), factors))
     kappa = perm.permeability(risk, solid, kappa_solid=2e-4, kappa_min=5e-3, power=power, factors=factors)
-    assert kappa.shape == (nx // fx, ny // fy, nz // fz) and kappa.dtype == runtime.np_real()
+    assert kappa.shape == tuple(n // f for n, f in zip(shape, factors)) and kappa.dtype == runtime.np_real()
     np.testing.assert_allclose(kappa, expected, rtol=2e-6)
 
 

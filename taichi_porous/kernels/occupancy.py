@@ -122,7 +122,7 @@ class Occupancy:
             raise OverflowError(f"more than {self.max_agents} agents in the count grid; use count_dtype='int32'")
         box = self._box()
         if box is not None:
-            self._add(sign, *self.track_window, *box)
+            self._add(sign, *self.track_window, *box[:6])  # z from each slab's box
         self._added += sign
 
     def track(self, first: int, last: int) -> None:
@@ -138,7 +138,7 @@ class Occupancy:
         """Zero the scratch inside the box of what was marked since the last clear."""
         box = self._box()
         if box is not None:
-            self._clear(*box)
+            self._clear(*box[:6])
         self._empty_box()
 
     def occupied_fraction(self, first: int, last: int, minus_scratch: bool = False) -> np.ndarray:
@@ -226,9 +226,6 @@ class Occupancy:
                 raise ValueError("arc: non-finite value among the used vertices")
         return verts, cnt, arcs
 
-    def _empty_box(self) -> None:
-        self._reset_boxes()
-
     def _box(self):
         """Inclusive box (k0, k1, i0, i1, j0, j1, l0, l1) of the marks, or None if nothing is marked."""
         b = self._read_box()
@@ -236,7 +233,7 @@ class Occupancy:
 
     # one launch each (a field's to_numpy / from_numpy costs ~10 x more, and these run per mark)
     @ti.kernel
-    def _reset_boxes(self):
+    def _empty_box(self):
         for k in range(self.slabs):
             for a in ti.static(range(3)):
                 self.slab_box[k, 2 * a] = _BIG
@@ -335,7 +332,7 @@ class Occupancy:
 
     @ti.kernel
     def _add(self, sign: ti.i32, t0: ti.i32, t1: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32,
-             j0: ti.i32, j1: ti.i32, l0: ti.i32, l1: ti.i32):
+             j0: ti.i32, j1: ti.i32):
         # Parallel over (k, i, j) columns of the box, skipping those outside slab k's box, a
         # contiguous serial run over l: each count cell has one writer, so a plain
         # read-modify-write; held (per cell, over the slabs [t0, t1)) is shared by the slabs, so atomic.
@@ -351,8 +348,7 @@ class Occupancy:
                     ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
 
     @ti.kernel
-    def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32,
-               l0: ti.i32, l1: ti.i32):
+    def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32):
         for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
             if self._in_slab_box(k, i, j):
                 for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
