@@ -97,7 +97,7 @@ def test_turn_onto_leaves_on_heading_and_respects_radius():
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 10_000), st.floats(0.1, 0.6))
-def test_limit_climb_bounds_slope_holds_reachable_ends_and_only_raises_inside_the_cone(seed, slope_max):
+def test_limit_climb_bounds_slope_holds_the_ends_and_only_raises_inside_the_cone(seed, slope_max):
     rng = np.random.default_rng(seed)
     p = int(rng.integers(20, 200))
     xy = np.cumsum(rng.uniform(0.0, 2.0, (3, p, 2)), axis=1)  # some segments almost vertical
@@ -110,7 +110,11 @@ def test_limit_climb_bounds_slope_holds_reachable_ends_and_only_raises_inside_th
     assert np.array_equal(out[..., :2], v[..., :2])
     r = reachable
     assert np.all(paths.slope(out[r]) <= slope_max * (1 + 1e-9))
-    assert np.allclose(out[r][:, [0, -1], 2], v[r][:, [0, -1], 2])
+    # the ends never move (the start is where the UAV is): ends out of reach keep a step the
+    # slope check rejects
+    assert np.array_equal(out[:, [0, -1], 2], v[:, [0, -1], 2])
+    if (~r).any():
+        assert np.all(paths.slope(out[~r]).max(axis=1) > 0.98 * slope_max)
     # inside the cone the ends allow, a point is only ever raised
     lower = np.maximum(z[:, :1] - 0.98 * lip * h, z[:, -1:] - 0.98 * lip * (h[:, -1:] - h))
     upper = np.minimum(z[:, :1] + 0.98 * lip * h, z[:, -1:] + 0.98 * lip * (h[:, -1:] - h))

@@ -5,10 +5,13 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from taichi_porous import scenario, verify
 from taichi_porous.cli import _planner_options, run_plan
 from taichi_porous.io import plan as plan_io
+from taichi_porous.planning import decentralized
 
 from conftest import SCENARIOS
 
@@ -154,3 +157,48 @@ def test_plan_written_atomically_and_readable(tmp_path, fig6):
     assert back.status == "solved"
     assert np.allclose(back.agent("red").positions, p.agent("red").positions, atol=1e-8, equal_nan=True)
     assert not list(tmp_path.glob(".*.part"))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000))
+def test_closest_approach_of_two_linear_motions_matches_dense_sampling(seed):
+    """The planner's exact check between two kept trajectories (``decentralized._closest_approach``):
+    the least distance of two UAVs moving linearly between common samples, NaN where one is gone."""
+    rng = np.random.default_rng(seed)
+    t = int(rng.integers(2, 12))
+    a = np.cumsum(rng.normal(0.0, 3.0, (t, 3)), axis=0)
+    b = a + rng.normal(0.0, 5.0, (t, 3))
+    if t > 3:
+        b[int(rng.integers(0, t))] = np.nan  # one UAV not in the airspace at that sample
+    exact = decentralized._closest_approach(a, b)
+    d0, d1 = a[:-1] - b[:-1], a[1:] - b[1:]
+    tau = np.linspace(0.0, 1.0, 4001)[:, None, None]
+    dense = np.linalg.norm(d0 * (1 - tau) + d1 * tau, axis=-1)
+    finite = np.isfinite(dense)
+    if not finite.any():
+        assert exact == np.inf
+        return
+    step = np.nanmax(np.linalg.norm(d1 - d0, axis=-1)) / 4000
+    assert exact <= dense[finite].min() + 1e-9
+    assert dense[finite].min() <= exact + step + 1e-9
+
+
+def test_an_agent_covered_at_an_update_holds_its_trajectory_and_the_plan_stays_safe():
+    """With updates every 15 s, 30 UAVs over a 1 km city (16 seeds per field): agents in the air
+    whose new sets are covered by higher ones at an update keep the trajectory they fly, ranked
+    above the others, instead of stopping the planning. Every agent that takes off arrives, and
+    separation, clearance and every limit hold; the only failed check is the format's, for the
+    agents grounded at take-off (rows null, their failure named)."""
+    from taichi_porous.bench.scenarios import random_city
+
+    s = scenario.from_dict(random_city(30, 1, cells=(64, 64, 8), size=(1000.0, 1000.0, 120.0), towers=12,
+                                       departure_window=40.0, start_spacing=80.0, after_arrival="remove"))
+    p, report, _ = run_plan(s, "decentralized", _planner_options(16, 15.0, 0.1), None)
+    assert p.metrics["steering"].get("held_trajectories", 0) >= 1  # the rule was exercised
+    flew = [a for a in p.agents if np.isfinite(a.positions[:, 0]).any()]
+    assert flew and all(a.arrived_at is not None for a in flew)
+    grounded = {a.id for a in p.agents} - {a.id for a in flew}
+    assert grounded == {f["agent"] for f in p.failures}
+    assert {c.name for c in report.checks if not c.ok} <= {"format"}
+    checked = {c.name for c in report.checks if c.checked}
+    assert {"separation", "clearance", "speed_max", "speed_min", "turn_rate", "climb"} <= checked

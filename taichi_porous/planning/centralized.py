@@ -17,26 +17,12 @@ import numpy as np
 
 from ..kernels.levelset import LevelSetDensity
 from ..scenario import Scenario
-from .paths import Family
 from ..engine import FamilyTask, Local
 from .result import PlanResult, assemble
 from .sequential import plan as priority_plan
 from .sequential import priority_order
-from .single import (AgentState, Context, PlannerOptions, choose, family, forbidden_for, mark_choice,
-                     record_prediction, trajectory_windows)
-
-
-def conflicted(ctx: Context, agent, choice) -> bool:
-    """Whether ``choice`` passes through a cell the others occupy (count minus scratch) in a slab."""
-    one = Family(choice.vertices[None], np.array([choice.arc_step]), np.array([choice.length]), np.zeros(1, int))
-    forb = forbidden_for(ctx, one)[0]  # (K, P)
-    win = trajectory_windows(ctx, agent, choice)[0]
-    p = choice.vertices.shape[0]
-    idx = np.arange(p)[None, :]
-    lo = np.floor(win[:, 0:1] / max(choice.arc_step, 1e-12)) - 1
-    hi = np.ceil(win[:, 1:2] / max(choice.arc_step, 1e-12)) + 1
-    inside = (idx >= lo) & (idx <= hi) & (win[:, 0:1] <= win[:, 1:2])
-    return bool((forb & inside).any())
+from .single import (AgentState, Context, PlannerOptions, choose, conflict_slab, family, forbidden_for,
+                     mark_choice, record_prediction)
 
 
 def _density_risk(ctx: Context, levelset, others: list, gain: float) -> np.ndarray:
@@ -89,7 +75,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             ctx.occupancy.clear_scratch()
             mark_choice(ctx, a, choices[a.id])  # scratch = own trajectory: forbidden = the others
             with ctx.timer.phase("conflicts"):
-                bad = conflicted(ctx, a, choices[a.id])
+                bad = conflict_slab(ctx, choices[a.id]) is not None
             if not bad:
                 ctx.occupancy.clear_scratch()
                 continue

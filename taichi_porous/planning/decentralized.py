@@ -14,6 +14,15 @@ default) only those of higher priority (the scenario's ``priority``, then file o
 pair suffices: the lower agent flies outside the higher one's set dilated by the separation, and the
 higher one flies inside its own set, so the pair stays separated. The order is shared information,
 so the plan stays decentralized.
+
+At an update, an agent in the air whose new set is covered by higher ones (two UAVs closer than
+v_max x a slab overlap in slab sweeps, whatever their real distance) holds the trajectory it
+flies: its last choice, which every agent can rebuild like the family it came from. It ranks above
+every other flying agent, with that trajectory's tight sweep for its set, so the others give way
+to it; two held trajectories are checked against each other exactly (closest approach of their
+sampled linear motion, as flown), since both are known. A held trajectory that meets one held
+above it is refused and its agent plans from its family at the top; if that fails too, planning
+stops.
 """
 from __future__ import annotations
 
@@ -25,8 +34,8 @@ from ..scenario import Scenario
 from .result import PlanResult, assemble
 from .sequential import priority_order
 from ..engine import FamilyTask, Local
-from .single import (AgentState, Context, PlannerOptions, choose, continuation, forbidden_for, mark,
-                     record_prediction, shared_family)
+from .single import (AgentState, Context, PlannerOptions, choose, conflict_slab, continuation, forbidden_for, mark,
+                     mark_choice, record_prediction, shared_family)
 
 
 _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
@@ -37,6 +46,37 @@ def _others_risk(ctx, first_slab: int, last_slab: int, gain: float) -> np.ndarra
     (the others' prediction sets: the caller has taken the agent's own out) holds a cell, x gain."""
     frac = ctx.occupancy.occupied_fraction(first_slab, last_slab)
     return np.clip(gain * frac, 0.0, 1.0).astype(np.float32)
+
+
+def _samples(ctx, choice, t0: float, t1: float) -> np.ndarray:
+    """(T, 3) positions (m) of ``choice`` on the plan's time base over [t0, t1]; NaN once a UAV
+    that leaves on arrival is gone (a sample later than its arrival)."""
+    step = ctx.scenario.time_step
+    t = np.arange(round(t0 / step), round(t1 / step) + 1) * step
+    p = choice.positions(t)
+    if ctx.scenario.after_arrival == "remove":
+        p[t > choice.arrival_time + step] = np.nan
+    return p
+
+
+def _closest_approach(a: np.ndarray, b: np.ndarray) -> float:
+    """Least distance (m) of two UAVs moving linearly between common samples a, b (T, 3) (NaN:
+    not in the airspace); inf when they share no segment."""
+    d0, e = a[:-1] - b[:-1], (a[1:] - b[1:]) - (a[:-1] - b[:-1])
+    with np.errstate(invalid="ignore"):
+        tau = np.clip(-np.einsum("ij,ij->i", d0, e) / np.maximum(np.einsum("ij,ij->i", e, e), 1e-300), 0.0, 1.0)
+        dist = np.linalg.norm(d0 + tau[:, None] * e, axis=1)
+    dist = dist[np.isfinite(dist)]
+    return float(dist.min()) if dist.size else np.inf
+
+
+def _mark_kept(ctx, held, t_u: float) -> None:
+    """Add the tight sweeps from t_u of the kept trajectories ``held`` [(agent, choice, samples)] to the count."""
+    with ctx.timer.phase("prediction_sets"):
+        for a, choice, _ in held:
+            mark_choice(ctx, a, choice, since=t_u)
+            ctx.occupancy.add_scratch(+1)
+            ctx.occupancy.clear_scratch()
 
 
 def land(ctx: Context, agent, state: AgentState, event):
@@ -168,9 +208,15 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             return _others_risk(ctx, risk_slabs.start, risk_slabs.stop, options.risk_gain)
 
         def keep(a, new_shared, new_own):
-            if new_own.size:  # else no candidate under this steering: keep the previous family
+            # else keep the previous family: no candidate under this steering, or a detour so long
+            # that no speed profile reaches the goal by the deadline even in an empty sky
+            if new_own.size and flyable(a, new_own):
                 shared[a.id], own[a.id] = new_shared, new_own
                 continued.discard(a.id)
+
+        def flyable(a, fam):
+            clear = np.zeros((fam.size, ctx.slabs.count, fam.vertices.shape[1]), bool)
+            return choose(ctx, a, states[a.id], fam, clear)[0] is not None
 
         moving = [a for a in active if not states[a.id].arrived]
         for r in range(1, max(1, options.rounds)):
@@ -219,23 +265,57 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             mark(ctx, a, states[a.id], shared[a.id])
             record_prediction(ctx, a)
         ctx.occupancy.clear_scratch()
-        # by priority, an agent whose set is covered by higher ones moves to the top and the epoch's
-        # choices are made again (a deterministic function of shared information, like the rest)
-        # When no order helps, one last pass places the agents below the blocked one without it:
-        # an agent still on the ground that has no plan stays there for good (not in the airspace;
-        # every agent knows it, by the same function of shared information; a later take-off
-        # would leave its start_time). One in the air cannot stop: then planning stops.
+        # By priority, an agent in the air whose set is covered by higher ones keeps the trajectory
+        # it flies (its last choice, which every agent can rebuild like the family it came from)
+        # and ranks above every other flying agent, with that trajectory's tight sweep for its set:
+        # the others now give way to it, and the kept ones are checked against each other. Another
+        # agent whose set is covered moves to the top and the epoch's choices are made again (a
+        # deterministic function of shared information, like the rest). When no order helps, one
+        # last pass places the agents below the blocked one without it: an agent still on the
+        # ground that has no plan stays there for good (not in the airspace; every agent knows it,
+        # by the same function of shared information; a later take-off would leave its
+        # start_time). One in the air cannot stop: then planning stops.
         give_up = shrunk = False
-        for attempt in range(_REORDERS + 3 if by_priority else 1):
-            choices, epoch_failures = {}, []
+        kept, refused = {}, set()  # agent id -> its last choice, held this epoch; ids that cannot hold it
+        landing = {ev.agent for ev in scenario.events if abs(round(ev.at / step) * step - t_u) < 1e-9}
+        first_slab = ctx.slabs.index(t_u)
+        reorders = 0
+        for attempt in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
+            choices, epoch_failures, to_keep = {}, [], []
+            placed = False
             if by_priority:
                 # an agent holding at its goal cannot give way: it ranks above every flying one;
-                # one in the air ranks above those still on the ground, since it cannot stay out
-                # of the airspace (without a plan it stops the planning; they would stay grounded)
-                active.sort(key=lambda a: (not states[a.id].arrived, not states[a.id].airborne, rank[a.id]))
+                # then those keeping their trajectories; one in the air ranks above those still on
+                # the ground, since it cannot stay out of the airspace (without a plan it stops the
+                # planning; they would stay grounded)
+                active.sort(key=lambda a: (not states[a.id].arrived, a.id not in kept, not states[a.id].airborne,
+                                           rank[a.id]))
                 ctx.occupancy.reset()  # from here on the count holds the sets of the agents already placed
+            held = []  # (agent, choice, samples) of the kept trajectories placed so far, marked after the last
             for a in active:
                 st = states[a.id]
+                if a.id in kept:
+                    # against those holding at their goals (the count so far) by their sets, against
+                    # the kept ones above it exactly: both trajectories are known, and their slab
+                    # sweeps would overlap for any two UAVs closer than v_max x a slab
+                    with ctx.timer.phase("prediction_sets"):
+                        ctx.occupancy.clear_scratch()
+                        k = conflict_slab(ctx, kept[a.id], own=False, first=first_slab, last=commit_end_slab)
+                        samples = _samples(ctx, kept[a.id], t_u, t_end)
+                        near = [b.id for b, _, other in held if _closest_approach(samples, other) < scenario.separation]
+                    if k is not None or near:
+                        where = (f"meets those holding at their goals at t={ctx.slabs.edges[k]:.2f}s (slab {k})"
+                                 if k is not None else f"comes closer than the separation to the kept {near[0]}")
+                        epoch_failures.append({"agent": a.id, "time": round(t_u, 6), "kept": True, "reason": (
+                            "own prediction set covered by the higher-priority agents', and the trajectory it "
+                            f"flies {where} before t={t_end:g}s")})
+                        break
+                    choices[a.id] = kept[a.id]
+                    held.append((a, kept[a.id], samples))
+                    continue
+                if held and not placed:
+                    _mark_kept(ctx, held, t_u)
+                    placed = True
                 if not st.arrived:
                     say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s: speed profile {a.id}")
                     with ctx.timer.phase("prediction_sets"):
@@ -259,6 +339,9 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     if choice is None:
                         if by_priority:
                             reason = reason.replace("covered by the others'", "covered by the higher-priority agents'")
+                            if st.airborne and pieces[a.id] and a.id not in refused | landing:
+                                to_keep.append(a)  # placed on the next pass, above the flying ones
+                                continue
                         epoch_failures.append({"agent": a.id, "time": round(t_u, 6), "reason": reason})
                         if by_priority and (st.airborne or not give_up):
                             break
@@ -269,11 +352,23 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         mark(ctx, a, st, shared[a.id])
                         ctx.occupancy.add_scratch(+1)
                         ctx.occupancy.clear_scratch()
+            if held and not placed:
+                _mark_kept(ctx, held, t_u)
+            if to_keep:  # whatever else failed on this pass is tried again with them kept
+                kept.update((a.id, pieces[a.id][-1][2]) for a in to_keep)
+                ctx.steering["held_trajectories"] = ctx.steering.get("held_trajectories", 0) + len(to_keep)
+                continue
             if not epoch_failures or not by_priority or give_up:
                 break
             blocked = epoch_failures[0]["agent"]
-            flying = [a.id for a in active if not states[a.id].arrived]
-            if own[blocked].size == 0 or flying[0] == blocked or attempt >= _REORDERS:
+            if epoch_failures[0].get("kept"):
+                # its trajectory meets one kept above it: it plans from its family again, at the top
+                del kept[blocked]
+                refused.add(blocked)
+                rank[blocked] = min(rank.values()) - 1
+                continue
+            flying = [a.id for a in active if not states[a.id].arrived and a.id not in kept]
+            if own[blocked].size == 0 or flying[0] == blocked or reorders >= _REORDERS:
                 # its own set is empty, nobody flying ranks above it, or the reorders are spent
                 if states[blocked].airborne:
                     # last resort before planning stops: it and every airborne agent above it keep
@@ -284,7 +379,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     shrunk = True
                     above = active[:next(i for i, a in enumerate(active) if a.id == blocked) + 1]
                     narrowed = [a for a in above if states[a.id].airborne and not states[a.id].arrived
-                                and pieces[a.id] and a.id not in continued]
+                                and pieces[a.id] and a.id not in continued and a.id not in kept]
                     if not narrowed:
                         break
                     for a in narrowed:
@@ -292,8 +387,10 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     continue
                 give_up = True
                 continue
+            reorders += 1
             rank[blocked] = min(rank.values()) - 1
         for f in epoch_failures:
+            f.pop("kept", None)
             if not states[f["agent"]].airborne:
                 grounded[f["agent"]] = f
         failures.extend(f for f in epoch_failures if states[f["agent"]].airborne)

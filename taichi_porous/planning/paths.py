@@ -86,12 +86,12 @@ def resample(polylines: np.ndarray, count: int) -> np.ndarray:
     if s >= 2 and not np.isnan(polylines[..., 0]).any():
         return _resample_dense(polylines, count)
     cum = arc_lengths(polylines)
-    total = np.nanmax(cum, axis=1)
     valid = np.isfinite(cum)
+    total = np.where(valid, cum, 0.0).max(axis=1)  # 0 for an all-padding row (nanmax would warn)
     # strictly increasing key per row; padded entries pushed beyond the row's end
     eps = 1e-12 * (1 + np.arange(s))[None, :]
     key = np.where(valid, cum + eps, total[:, None] + 1 + eps)
-    offset = (np.arange(c) * (np.nanmax(total) + 10.0))[:, None]
+    offset = (np.arange(c) * (total.max() + 10.0))[:, None]
     targets = np.linspace(0.0, 1.0, count)[None, :] * total[:, None]
     flat_key = (key + offset).ravel()
     pos = np.searchsorted(flat_key, (targets + offset).ravel(), side="right") - 1
@@ -150,8 +150,8 @@ def limit_climb(v: np.ndarray, slope_max: float) -> np.ndarray:
     """(C, P, 3) paths with the height profile z(h) over the horizontal arc length h replaced by
     the least function above it (clipped to the cone the endpoints allow) whose slope is at most
     ``slope_max`` (|dz| / segment length, with 2 % to spare): the sup-convolution with L|h|, by
-    two running maxima. The ends are held wherever their height difference is reachable at that
-    slope; x and y are kept, so the result has kinks where the profile joins the envelope (smooth
+    two running maxima. The ends are held (a path whose ends differ by more than that slope allows
+    keeps a step there and fails the slope check); x and y are kept, so the result has kinks where the profile joins the envelope (smooth
     it again). Raising rather than lowering keeps a path that climbs over a roof above it."""
     lipschitz = 0.98 * slope_max / np.sqrt(max(1.0 - slope_max**2, 1e-12))  # dz/dh of that slope
     dh = np.linalg.norm(np.diff(v[..., :2], axis=1), axis=-1)
@@ -165,6 +165,9 @@ def limit_climb(v: np.ndarray, slope_max: float) -> np.ndarray:
     behind = np.maximum.accumulate((zc - lipschitz * h)[:, ::-1], axis=1)[:, ::-1] + lipschitz * h
     out = v.copy()
     out[..., 2] = np.maximum(ahead, behind)
+    # the ends stay: the start is where the UAV is, the goal where it must be (where their height
+    # difference is out of reach the envelope would move them, and the path fails the slope check)
+    out[:, 0, 2], out[:, -1, 2] = z[:, 0], z[:, -1]
     return out
 
 

@@ -233,6 +233,7 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
     if fam.size == 0:
         return None, "own prediction set is empty: " + why_no_candidates(ctx, agent, state, fam)
     times, slab_of_step = ctx.slabs.nodes(t0, agent.arrival_time)
+    slab_shown = slab_of_step  # for the reason: the global slab, not the merged one below
     if len(times) > 2 and times[1] - times[0] < 0.5 * ctx.slabs.duration:
         # a sliver of a first step (an event off the slab grid) cannot resolve [v_min, v_max] on
         # the vertex lattice: merge it into the next step, which then avoids both slabs
@@ -240,6 +241,7 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
         forbidden = np.concatenate([forbidden, forbidden[:, k0:k0 + 1] | forbidden[:, k1:k1 + 1]], axis=1)
         times = np.delete(times, 1)
         slab_of_step = np.concatenate([[forbidden.shape[1] - 1], slab_of_step[2:]]).astype(np.int32)
+        slab_shown = np.concatenate([[k1], slab_shown[2:]])
     p = fam.vertices.shape[1]
     lo_stretch, hi_stretch = fam.stretch()
     with ctx.timer.phase("speed_profiles"):
@@ -249,9 +251,14 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
         best = sp.best(prof, fam.length)
     if best < 0:
         blocked = prof.first_blocked[prof.first_blocked >= 0]
-        step = int(blocked.max()) if blocked.size else 0
+        if not blocked.size:  # every candidate ran out of time, none was walled in
+            return None, (f"deadline: no speed profile in [v_min, v_max] on the {fam.size} candidates (shortest "
+                          f"{float(fam.length.min()):.4g} m, against v_max x (arrival_time - t) = "
+                          f"{agent.v_max * (agent.arrival_time - t0):.4g} m) reaches the goal by "
+                          f"t={agent.arrival_time:g}s" + (" clear of the others' sets" if forbidden.any() else ""))
+        step = int(blocked.max())
         t = float(times[min(step, len(times) - 1)])
-        return None, f"own prediction set covered by the others' at t={t:.2f}s (slab {int(slab_of_step[min(step, len(slab_of_step) - 1)])})"
+        return None, f"own prediction set covered by the others' at t={t:.2f}s (slab {int(slab_shown[min(step, len(slab_shown) - 1)])})"
     return Choice(fam.vertices[best], float(fam.arc_step[best]), float(fam.length[best]), times,
                   prof.node_index[best], float(prof.arrival_time[best])), None
 
@@ -283,14 +290,15 @@ def why_no_candidates(ctx: Context, agent: Agent, state: AgentState, fam: Family
             + f", length <= {reach:.4g} m)" + (f": {fam.note}" if fam.note else ""))
 
 
-def trajectory_windows(ctx: Context, agent: Agent, choice: Choice) -> np.ndarray:
-    """(1, K, 2) arc windows of an actual trajectory: slab k holds [s(t_k), s(t_k+1)] (tight)."""
+def trajectory_windows(ctx: Context, agent: Agent, choice: Choice, since: float | None = None) -> np.ndarray:
+    """(1, K, 2) arc windows of an actual trajectory: slab k holds [s(t_k), s(t_k+1)] (tight);
+    with ``since`` (s) the slabs that end by then are empty (the past, which nobody reads)."""
     edges = ctx.slabs.edges
     t0 = float(choice.node_times[0])
     s = sp.arc_at(choice.arc_step, choice.node_times, choice.node_index, choice.arrival_time,
                   np.clip(edges, t0, None))
     lo, hi = s[:-1], s[1:]
-    empty = edges[1:] <= t0
+    empty = edges[1:] <= max(t0, since if since is not None else t0)
     if ctx.scenario.after_arrival == "remove":
         empty |= edges[:-1] >= choice.arrival_time
     lo = np.where(empty, 1.0, lo)
@@ -298,12 +306,28 @@ def trajectory_windows(ctx: Context, agent: Agent, choice: Choice) -> np.ndarray
     return np.stack([lo, hi], axis=-1)[None].astype(np.float32)
 
 
-def mark_choice(ctx: Context, agent: Agent, choice: Choice) -> None:
-    """Mark an actual trajectory (as a one-candidate family with tight windows) into the scratch."""
+def mark_choice(ctx: Context, agent: Agent, choice: Choice, since: float | None = None) -> None:
+    """Mark an actual trajectory (as a one-candidate family with tight windows, from ``since``)
+    into the scratch."""
     p = choice.vertices.shape[0]
     arc = (choice.arc_step * np.arange(p)[None, :]).astype(np.float32)
     ctx.occupancy.mark(choice.vertices[None].astype(np.float32), np.array([p], np.int32), arc,
-                       trajectory_windows(ctx, agent, choice), ctx.radius)
+                       trajectory_windows(ctx, agent, choice, since), ctx.radius)
+
+
+def conflict_slab(ctx: Context, choice: Choice, own: bool = True, first: int = 0, last: int | None = None):
+    """First slab in [first, last) in which ``choice`` passes a vertex cell the others hold (the
+    count minus the scratch, or with ``own=False`` the count), with the speed search's margin of
+    one vertex each side of a slab's arc window; None if there is none."""
+    one = Family(choice.vertices[None], np.array([choice.arc_step]), np.array([choice.length]), np.zeros(1, int))
+    forb = forbidden_for(ctx, one, own)[0]  # (K, P)
+    win = trajectory_windows(ctx, None, choice)[0]
+    idx = np.arange(choice.vertices.shape[0])[None, :]
+    lo = np.floor(win[:, 0:1] / max(choice.arc_step, 1e-12)) - 1
+    hi = np.ceil(win[:, 1:2] / max(choice.arc_step, 1e-12)) + 1
+    hit = ((forb & (idx >= lo) & (idx <= hi) & (win[:, 0:1] <= win[:, 1:2])).any(axis=1))[first:last]
+    k = np.flatnonzero(hit)
+    return int(first + k[0]) if k.size else None
 
 
 def forbidden_for(ctx: Context, fam: Family, own: bool = True) -> np.ndarray:
