@@ -4,8 +4,10 @@ Guarantee: each agent's family is a deterministic function of shared information
 last update, goals or goal candidates, deadlines, limits, map), so every agent computes every
 prediction set identically. Each agent picks a trajectory from its own family, which lies inside
 the prediction set the others computed for it, and avoids the others' prediction sets over the
-commit window [t_u, t_u + update_interval]: separation holds window by window whenever every agent
-finds a plan. Without updates the commit window is the whole horizon.
+commit window [t_u, t_u + update_interval] and the next one: separation holds window by window
+whenever every agent finds a plan, and the trajectories flown at the next update are clear of
+each other over its window (an agent clear only up to the update could be left head-on to another,
+too close for any turn). Without updates the commit window is the whole horizon.
 
 Whom an agent avoids (``PlannerOptions.yield_to``): with "all" (paper Algorithm 2) every other
 agent's prediction set, so two agents whose sets overlap can block each other; with "priority" (the
@@ -20,9 +22,10 @@ v_max x a slab overlap in slab sweeps, whatever their real distance) holds the t
 flies: its last choice, which every agent can rebuild like the family it came from. It ranks above
 every other flying agent, with that trajectory's tight sweep for its set, so the others give way
 to it; two held trajectories are checked against each other exactly (closest approach of their
-sampled linear motion, as flown), since both are known. A held trajectory that meets one held
-above it is refused and its agent plans from its family at the top; if that fails too, planning
-stops.
+sampled linear motion, as flown, over the commit window and the next), since both are known. A
+held trajectory that meets one held above it is refused and its agent plans from its family at
+the top; if that fails too, it holds its trajectory when that is clear over the commit window
+alone, else planning stops.
 """
 from __future__ import annotations
 
@@ -71,9 +74,9 @@ def _closest_approach(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _mark_kept(ctx, held, t_u: float) -> None:
-    """Add the tight sweeps from t_u of the kept trajectories ``held`` [(agent, choice, samples)] to the count."""
+    """Add the tight sweeps from t_u of the kept trajectories ``held`` [(agent, choice, ...)] to the count."""
     with ctx.timer.phase("prediction_sets"):
-        for a, choice, _ in held:
+        for a, choice, *_ in held:
             mark_choice(ctx, a, choice, since=t_u)
             ctx.occupancy.add_scratch(+1)
             ctx.occupancy.clear_scratch()
@@ -277,6 +280,9 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         # start_time). One in the air cannot stop: then planning stops.
         give_up = shrunk = False
         kept, refused = {}, set()  # agent id -> its last choice, held this epoch; ids that cannot hold it
+        clear_now, short_hold = set(), set()  # refused ids clear over this window; those held over it only
+        t_look = min(t_end + (interval or 0.0), horizon)
+        n_commit = int(round(t_end / step) - round(t_u / step)) + 1  # samples of a held trajectory up to t_end
         landing = {ev.agent for ev in scenario.events if abs(round(ev.at / step) * step - t_u) < 1e-9}
         first_slab = ctx.slabs.index(t_u)
         reorders = 0
@@ -291,27 +297,38 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 active.sort(key=lambda a: (not states[a.id].arrived, a.id not in kept, not states[a.id].airborne,
                                            rank[a.id]))
                 ctx.occupancy.reset()  # from here on the count holds the sets of the agents already placed
-            held = []  # (agent, choice, samples) of the kept trajectories placed so far, marked after the last
+            held = []  # (agent, choice, samples, short) of the kept trajectories placed so far, marked after the last
             for a in active:
                 st = states[a.id]
                 if a.id in kept:
                     # against those holding at their goals (the count so far) by their sets, against
                     # the kept ones above it exactly: both trajectories are known, and their slab
-                    # sweeps would overlap for any two UAVs closer than v_max x a slab
+                    # sweeps would overlap for any two UAVs closer than v_max x a slab. Over this
+                    # window and the next, like every choice (over this one only as a last resort)
+                    short = a.id in short_hold
                     with ctx.timer.phase("prediction_sets"):
                         ctx.occupancy.clear_scratch()
-                        k = conflict_slab(ctx, kept[a.id], own=False, first=first_slab, last=commit_end_slab)
-                        samples = _samples(ctx, kept[a.id], t_u, t_end)
-                        near = [b.id for b, _, other in held if _closest_approach(samples, other) < scenario.separation]
+                        samples = _samples(ctx, kept[a.id], t_u, t_look)
+                        n = n_commit if short else len(samples)
+                        k = conflict_slab(ctx, kept[a.id], own=False, first=first_slab,
+                                          last=commit_end_slab if short else lookahead_end_slab)
+                        near = [b.id for b, _, other, b_short in held
+                                if _closest_approach(samples[:n_commit if b_short else n],
+                                                     other[:n_commit if b_short else n]) < scenario.separation]
                     if k is not None or near:
+                        if not short and (conflict_slab(ctx, kept[a.id], own=False, first=first_slab,
+                                                        last=commit_end_slab) is None and
+                                          all(_closest_approach(samples[:n_commit], other[:n_commit])
+                                              >= scenario.separation for _, _, other, _ in held)):
+                            clear_now.add(a.id)  # clear of them up to the next update
                         where = (f"meets those holding at their goals at t={ctx.slabs.edges[k]:.2f}s (slab {k})"
                                  if k is not None else f"comes closer than the separation to the kept {near[0]}")
                         epoch_failures.append({"agent": a.id, "time": round(t_u, 6), "kept": True, "reason": (
                             "own prediction set covered by the higher-priority agents', and the trajectory it "
-                            f"flies {where} before t={t_end:g}s")})
+                            f"flies {where} before t={t_end if short else t_look:g}s")})
                         break
                     choices[a.id] = kept[a.id]
-                    held.append((a, kept[a.id], samples))
+                    held.append((a, kept[a.id], samples, short))
                     continue
                 if held and not placed:
                     _mark_kept(ctx, held, t_u)
@@ -325,23 +342,25 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         fam = own[a.id]
                         forbidden = forbidden_for(ctx, fam, own=not by_priority)
                         ctx.occupancy.clear_scratch()
-                    choice = None
                     if interval:
-                        # hard only over the commit window (without updates, over the whole flight);
-                        # first try to keep clear over the next window as well, so that the next
-                        # update does not start from a position the others' sets already cover
-                        ahead = forbidden.copy()
-                        ahead[:, lookahead_end_slab:] = False
-                        choice, _ = choose(ctx, a, st, fam, ahead)
-                        forbidden[:, commit_end_slab:] = False
-                    if choice is None:
-                        choice, reason = choose(ctx, a, st, fam, forbidden)
+                        # hard over the commit window and the next one (without updates, over the
+                        # whole flight): a UAV clear of the others only up to the next update can be
+                        # left there head-on to one, too close for any turn within its limits; so
+                        # trajectories held at that update are clear of each other over its window
+                        forbidden[:, lookahead_end_slab:] = False
+                    choice, reason = choose(ctx, a, st, fam, forbidden)
                     if choice is None:
                         if by_priority:
                             reason = reason.replace("covered by the others'", "covered by the higher-priority agents'")
-                            if st.airborne and pieces[a.id] and a.id not in refused | landing:
-                                to_keep.append(a)  # placed on the next pass, above the flying ones
-                                continue
+                            if st.airborne and pieces[a.id] and a.id not in landing:
+                                if a.id not in refused:
+                                    to_keep.append(a)  # placed on the next pass, above the flying ones
+                                    continue
+                                if a.id in clear_now and a.id not in short_hold:
+                                    # last resort: it holds its trajectory, clear up to the next update
+                                    short_hold.add(a.id)
+                                    to_keep.append(a)
+                                    continue
                         epoch_failures.append({"agent": a.id, "time": round(t_u, 6), "reason": reason})
                         if by_priority and (st.airborne or not give_up):
                             break
