@@ -10,6 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from .. import obstacles
+from ..errors import SolverError
 from ..grid import Grid
 from ..kernels import occupancy as occ
 from ..kernels import speed_profile as sp
@@ -153,8 +154,12 @@ def family(ctx: Context, agent: Agent, state: AgentState, goal, goal_index: int 
         return Family.empty()
     key = (agent.id, goal_index)
     with ctx.timer.phase("fields"):
-        f = solve_field(ctx.grid, ctx.solid, start, goal, max_length=max_length, risk=risk, options=o.field,
-                        x0=ctx.warm_starts.get(key) if o.warm_start else None)
+        try:
+            f = solve_field(ctx.grid, ctx.solid, start, goal, max_length=max_length, risk=risk, options=o.field,
+                            x0=ctx.warm_starts.get(key) if o.warm_start else None)
+        except SolverError as exc:  # no field, no candidate: the agent's failure says why (not a crash)
+            ctx.warm_starts.pop(key, None)
+            return Family.empty(f"the Darcy solve from {np.round(start, 2).tolist()} failed ({exc})")
     if o.warm_start:
         ctx.warm_starts[key] = f.u.astype(np.float32)
     if ctx.inspect and agent.id not in ctx.inspection:
