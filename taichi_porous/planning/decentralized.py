@@ -286,7 +286,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         landing = {ev.agent for ev in scenario.events if abs(round(ev.at / step) * step - t_u) < 1e-9}
         first_slab = ctx.slabs.index(t_u)
         reorders = 0
-        for attempt in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
+        for _ in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
             choices, epoch_failures, to_keep = {}, [], []
             placed = False
             if by_priority:
@@ -309,20 +309,22 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     with ctx.timer.phase("prediction_sets"):
                         ctx.occupancy.clear_scratch()
                         samples = _samples(ctx, kept[a.id], t_u, t_look)
-                        n = n_commit if short else len(samples)
-                        k = conflict_slab(ctx, kept[a.id], own=False, first=first_slab,
-                                          last=commit_end_slab if short else lookahead_end_slab)
-                        near = [b.id for b, _, other, b_short in held
-                                if _closest_approach(samples[:n_commit if b_short else n],
-                                                     other[:n_commit if b_short else n]) < scenario.separation]
-                    if k is not None or near:
-                        if not short and (conflict_slab(ctx, kept[a.id], own=False, first=first_slab,
-                                                        last=commit_end_slab) is None and
-                                          all(_closest_approach(samples[:n_commit], other[:n_commit])
-                                              >= scenario.separation for _, _, other, _ in held)):
+                        k = conflict_slab(ctx, kept[a.id], own=False, first=first_slab, last=lookahead_end_slab)
+                        k_now = k is not None and k < commit_end_slab
+                        near_now, near_later = [], []  # kept ones it meets before t_end, and only after
+                        for b, _, other, b_short in held:
+                            if _closest_approach(samples[:n_commit], other[:n_commit]) < scenario.separation:
+                                near_now.append(b.id)
+                            elif not (short or b_short) and _closest_approach(samples, other) < scenario.separation:
+                                near_later.append(b.id)
+                    later = not short and ((k is not None and not k_now) or bool(near_later))
+                    if k_now or near_now or later:
+                        if not (k_now or near_now):
                             clear_now.add(a.id)  # clear of them up to the next update
+                        near = near_now or near_later
                         where = (f"meets those holding at their goals at t={ctx.slabs.edges[k]:.2f}s (slab {k})"
-                                 if k is not None else f"comes closer than the separation to the kept {near[0]}")
+                                 if k_now or (k is not None and not near) else
+                                 f"comes closer than the separation to the kept {near[0]}")
                         epoch_failures.append({"agent": a.id, "time": round(t_u, 6), "kept": True, "reason": (
                             "own prediction set covered by the higher-priority agents', and the trajectory it "
                             f"flies {where} before t={t_end if short else t_look:g}s")})

@@ -151,8 +151,8 @@ def limit_climb(v: np.ndarray, slope_max: float) -> np.ndarray:
     the least function above it (clipped to the cone the endpoints allow) whose slope is at most
     ``slope_max`` (|dz| / segment length, with 2 % to spare): the sup-convolution with L|h|, by
     two running maxima. The ends are held (a path whose ends differ by more than that slope allows
-    keeps a step there and fails the slope check); x and y are kept, so the result has kinks where the profile joins the envelope (smooth
-    it again). Raising rather than lowering keeps a path that climbs over a roof above it."""
+    keeps a step there and fails the slope check); x and y are kept, so the result has kinks where
+    the profile joins the envelope (smooth it again). Raising rather than lowering keeps a path that climbs over a roof above it."""
     lipschitz = 0.98 * slope_max / np.sqrt(max(1.0 - slope_max**2, 1e-12))  # dz/dh of that slope
     dh = np.linalg.norm(np.diff(v[..., :2], axis=1), axis=-1)
     h = np.concatenate([np.zeros((v.shape[0], 1)), np.cumsum(dh, axis=1)], axis=1)
