@@ -232,3 +232,44 @@ def test_input_validation():
     only_goal = np.where(dirichlet == 1, 0, dirichlet).astype(np.int8)
     res = solver.solve(kappa, only_goal)  # b = 0: the solution is 0
     assert res.iterations == 0 and not res.u.any()
+
+
+def _risk_steered_city(seed: int):
+    """A risk-steered planning field of the scale bench's city (2 km, 48 towers, solved on 2 x 2 x 2
+    blocks): the others' prediction sets as tubes of random risk over the towers' solid. Returns
+    (field grid, kappa, dirichlet)."""
+    from taichi_porous import obstacles, scenario
+    from taichi_porous.bench.scenarios import random_city
+    from taichi_porous.planning.field import FieldOptions, field_grid, problem
+
+    s = scenario.from_dict(random_city(1, 0, cells=(128, 128, 16), size=(2000.0, 2000.0, 120.0), towers=48))
+    g, solid = s.grid, obstacles.solid_mask(s, s.grid)
+    c = g.centers()
+    rng = np.random.default_rng(seed)
+    frac = np.zeros(g.shape)
+    for _ in range(rng.integers(20, 200)):
+        a, b = rng.uniform(g.lo, g.hi), rng.uniform(g.lo, g.hi)
+        t = np.clip((c - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+        near = np.linalg.norm(c - a - t[..., None] * (b - a), axis=-1) < rng.uniform(20, 120)
+        frac += near * rng.uniform(0.02, 0.5)
+    risk = np.clip(rng.uniform(1, 8) * frac, 0, 1).astype(np.float32)
+    free = np.argwhere(~solid)
+    i, j = rng.integers(len(free), size=2)
+    options = FieldOptions(coarsen=2)
+    return (field_grid(g, options)[0], *problem(g, solid, c[tuple(free[i])], c[tuple(free[j])], risk, options))
+
+
+def test_mgpcg_converges_where_the_w_cycle_preconditioner_is_indefinite():
+    # Seeds whose W-cycle (found by a search over 60 seeds, 8 of them) made CG break down
+    # (r.z < 0) and plain multigrid diverge: a 1000-agent bench run lost an agent's field so.
+    # MGPCG must reach the tolerance anyway (by V-cycles, which are SPD) and agree with a direct
+    # solve of the independent assembly.
+    methods = []
+    for seed in (8, 17, 26):
+        grid, kappa, dirichlet = _risk_steered_city(seed)
+        res = poisson.solver_for(grid).solve(kappa, dirichlet, method="mgpcg", tol=1e-8)
+        methods.append(res.method)
+        u_ref = ref.spsolve(ref.assemble_dirichlet(grid, kappa, dirichlet))
+        assert res.relres <= 1e-8
+        assert np.abs(res.u - u_ref).max() <= 1e-6, (seed, np.abs(res.u - u_ref).max())
+    assert "mgpcg-v" in methods, methods  # the fallback was exercised

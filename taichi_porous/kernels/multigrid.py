@@ -30,7 +30,10 @@ grid size; levels under ``w_min_cells`` are visited once (V), which saves kernel
 not change the iteration counts. The smoother is red-black Gauss-Seidel (``nu`` sweeps red-then-
 black before the coarse correction, black-then-red after it); the coarsest level (at most 4 cells
 per axis) gets symmetric lexicographic Gauss-Seidel sweeps from zero. So the cycle is a symmetric
-operator and can precondition CG.
+operator and can precondition CG. A V-cycle is also positive definite whatever the coarse
+operators; a W-cycle's second visit iterates the coarse cycle, and where the rediscretised coarse
+operators over-correct past 2 (high contrasts around solid), that iteration is indefinite: the
+Poisson solver then falls back to V-cycles (plain multigrid diverges there).
 
 Loops. On CPUs a thread walks a row of the last grid axis (contiguous in memory, no index
 division per cell); on GPUs one thread per cell. On CPUs the levels under ``fuse_max_cells`` run

@@ -6,7 +6,8 @@ flux; Dirichlet cells hold fixed values (``dirichlet`` code 1: u = 1, start ball
 ball). The unknowns are the free cells: ``A u_f = b`` with ``b`` the Dirichlet neighbours' flux.
 
 Solvers (``method``): weighted Jacobi, red-black SOR, geometric multigrid cycles ("mg", see
-multigrid.py: W-cycles by default) and CG preconditioned by one cycle ("mgpcg", the default). All
+multigrid.py: W-cycles by default) and CG preconditioned by one cycle ("mgpcg", the default; when
+a W-cycle is indefinite and CG breaks down it goes on with V-cycles, reported as "mgpcg-v"). All
 stop when the relative residual ``||b - A u|| / ||b||`` is at most ``tol`` or after ``max_iter``
 iterations (then ``relres`` says how far they got); NaN or divergence raises ``SolverError`` with
 the residual history.
@@ -414,7 +415,20 @@ class PoissonSolver:
             max_iter = {"mgpcg": 100, "mg": 100, "sor": 100 * n + 1000, "jacobi": 20 * n * n + 2000}[method]
         history: list[float] = []
         if method == "mgpcg":
-            relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history)
+            try:
+                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history)
+            except SolverError:
+                if self.mg_gamma == 1:
+                    raise
+                # The W-cycle's second coarse visit iterates a coarse cycle whose rediscretised
+                # operators can over-correct past 2 on high contrasts (risk fields next to solid):
+                # then the preconditioner is indefinite and CG breaks down (about 1 in 20 risk-
+                # steered city fields). A V-cycle is SPD whatever the coarse operators: CG
+                # converges, in about 1.5x the iterations. The residual history restarts.
+                ws, bnorm = self._load(kappa64, fixed, start)
+                ws.mg.gamma = 1
+                method, history = "mgpcg-v", []
+                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history)
         else:
             if method == "mg":
                 ws.run_mg(bnorm, tol, int(max_iter), history)

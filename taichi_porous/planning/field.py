@@ -109,17 +109,10 @@ def potential(grid: Grid, solid: np.ndarray, start, goal, risk=None, options: Fi
     try:
         return solver.solve(kappa, dirichlet, method=options.solver, tol=tol, x0=x0)
     except SolverError:
-        if options.solver != "mgpcg":
+        if x0 is None:
             raise
-        # a float32 preconditioner can lose definiteness on extreme contrasts: plain multigrid
-        # (the same hierarchy, no CG recurrence) is the robust fallback, from zero when a warm
-        # start (another problem's potential) was given and it diverges from there
-        try:
-            return solver.solve(kappa, dirichlet, method="mg", tol=tol, x0=x0)
-        except SolverError:
-            if x0 is None:
-                raise
-            return solver.solve(kappa, dirichlet, method="mg", tol=tol, x0=None)
+        # a warm start is another problem's potential: from zero the iteration owes it nothing
+        return solver.solve(kappa, dirichlet, method=options.solver, tol=tol, x0=None)
 
 
 def solve_field(grid: Grid, solid: np.ndarray, start, goal, *, max_length: float, risk=None,
