@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -13,6 +14,10 @@ from .errors import InfeasibleError, InputError, SolverError
 ARCH = click.option("--arch", type=click.Choice(["auto", "cpu", "cuda", "vulkan"]), default=None,
                     help="Taichi backend (default: env TAICHI_POROUS_ARCH or auto = CUDA if present, else CPU).")
 PRECISION = click.option("--precision", type=click.Choice(["f32", "f64"]), default=None, help="Float precision.")
+SLAB_SECONDS = click.option("--slab-seconds", type=click.FloatRange(min=0, min_open=True), default=None,
+                            help="Length of the prediction sets' time slabs (default: 64 slabs over the horizon, "
+                                 "or one per time step for centralized and sequential). Shorter slabs make the "
+                                 "sets tighter (a slab's sweep is v_max x its length) at a cost in time and memory.")
 FIELD_COARSEN = click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
                              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): "
                                   "~N^3 x fewer unknowns; streamlines and paths still avoid the scenario grid's solid.")
@@ -126,13 +131,18 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
 
 
 def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None,
-                     field_coarsen=1):
+                     field_coarsen=1, slab_count=None):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
     return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate, coarsen=field_coarsen),
-                          update_interval=update_interval,
+                          update_interval=update_interval, slab_count=slab_count,
                           family_slack=slack, inspect=inspect, yield_to=yield_to)
+
+
+def _slab_count(s, slab_seconds):
+    """Slabs over ``s``'s horizon for ``--slab-seconds`` (None: the planner's default count)."""
+    return int(math.ceil(s.horizon / slab_seconds - 1e-9)) if slab_seconds else None
 
 
 def _check_basis(basis, path, s):
@@ -234,18 +244,21 @@ def _summary(plan, report) -> str:
 @click.option("--workers", type=click.IntRange(1, 100000), default=None,
               help="Ray workers (default: one per CPU of the cluster, one Taichi thread each).")
 @FIELD_COARSEN
+@SLAB_SECONDS
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
 def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, yield_to,
-         rrd_path, png_path, data_dir, max_memory, basis_path, engine_name, address, workers, field_coarsen, quiet,
-         arch, precision):
+         rrd_path, png_path, data_dir, max_memory, basis_path, engine_name, address, workers, field_coarsen,
+         slab_seconds, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
     from . import resources
 
     s = _load(scenario_path, data_dir)
     budget = resources.parse_size(max_memory) if max_memory else None
-    resources.check(s, _planner_options(seeds, update_interval, family_slack), budget, method=method)
+    slab_count = _slab_count(s, slab_seconds)
+    resources.check(s, _planner_options(seeds, update_interval, family_slack, slab_count=slab_count), budget,
+                    method=method)
     _init(arch, precision)
     from .io import export
     from .io import plan as plan_io
@@ -262,7 +275,8 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     progress = None if quiet else _progress()
     order = priority_order.split(",") if priority_order else None
     options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
-                               yield_to=yield_to, surrogate=basis, field_coarsen=field_coarsen)
+                               yield_to=yield_to, surrogate=basis, field_coarsen=field_coarsen,
+                               slab_count=slab_count)
     engine = _engine(engine_name, address, workers, method)
     try:
         p, report, inspection = run_plan(s, method, options, progress, order, engine)
@@ -437,13 +451,16 @@ def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, a
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True)
 @click.option("--engines", default="local", show_default=True, help="Comma-separated: local, ray (as bench plan).")
 @FIELD_COARSEN
+@click.option("--slab-seconds", type=click.FloatRange(min=0, min_open=True), default=2.0, show_default=True,
+              help="Slab length of the prediction sets.")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_scale(agents, seed, update_interval, engines, field_coarsen, as_json, arch):
+def bench_scale(agents, seed, update_interval, engines, field_coarsen, slab_seconds, as_json, arch):
     """Decentralized planning with updates on a random 128x128x16 city of 2 km: time, memory, growth."""
     from .bench import plan as bench_plan_mod
 
-    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, bench_plan_mod.SCALE_CITY,
+    city = dict(bench_plan_mod.SCALE_CITY, slab_seconds=slab_seconds)
+    _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, city,
                                         _engines(engines), field_coarsen=field_coarsen), as_json)
 
 

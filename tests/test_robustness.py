@@ -531,3 +531,16 @@ def test_an_agent_covered_at_the_start_stays_grounded_with_or_without_updates(tm
         by_id = {a["id"]: a for a in plan["agents"]}
         assert by_id["first"]["arrived_at"] is not None
         assert all(p is None for p in by_id["second"]["positions"])
+
+
+def test_slab_seconds_sets_the_slab_length_and_the_plan_still_verifies(tmp_path):
+    """`plan --slab-seconds S`: slabs of S (a whole number of time steps dividing the update
+    interval) over the horizon, in the plan's metrics; the plan is verified like any other."""
+    doc = planar([agent("a", (-1.5, 0.5), (1.5, 0.3)), agent("b", (-1.5, -0.5), (1.5, -0.3))], cells=32)
+    src = write_scenario(tmp_path, doc)
+    for slab in (0.5, 2.0):
+        out = tmp_path / f"plan{slab}.json"
+        r = invoke("plan", src, "--out", out, "--quiet", "--update-interval", 2, "--slab-seconds", slab)
+        assert r.exit_code == 0, (r.output, r.exception)
+        assert json.loads(out.read_text())["metrics"]["slab_seconds"] == pytest.approx(slab)
+        assert invoke("verify", src, out).exit_code == 0

@@ -25,17 +25,22 @@ _TRAFFIC = {"start_spacing": 80.0, "after_arrival": "remove"}
 # fleet gets (a longer horizon in the default 64 slabs would coarsen every prediction set).
 PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0), "departure_window": 60.0, **_TRAFFIC,
              "reference": (100, 3.0)}  # agents, slab s
+# With updates, 2 s slabs at every N: a held trajectory's slab sweep is v_max x slab long, and at
+# 6 s (90 m, the default 64 slabs) the agents near a held one had no plan, so 300 agents stopped at
+# t = 120 s with 26 arrived; at 2 s the whole flight is planned and 132 arrive (ad hoc, seed 0).
 SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers": 48, "departure_window": 120.0,
-              **_TRAFFIC, "reference": (300, 6.0)}
+              **_TRAFFIC, "reference": (300, None), "slab_seconds": 2.0}
 
 
 def city_for(agents: int, city: dict) -> tuple[dict, float | None]:
-    """(``random_city`` arguments for ``agents`` in ``city``, slab length (s) to keep or None)."""
+    """(``random_city`` arguments for ``agents`` in ``city``, slab length (s) or None for the
+    default count): the city's ``slab_seconds``, else above its reference fleet the reference's."""
     args = dict(city)
     ref = args.pop("reference", None)
+    slab = args.pop("slab_seconds", None)
     if ref is None or agents <= ref[0]:
-        return args, None
-    return {**args, "departure_window": args["departure_window"] * agents / ref[0]}, ref[1]
+        return args, slab
+    return {**args, "departure_window": args["departure_window"] * agents / ref[0]}, slab or ref[1]
 
 
 def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, field_coarsen, out) -> None:
@@ -53,8 +58,8 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
         s = scenario.from_dict(random_city(agents, seed, **args))
         options = _planner_options(32, update_interval, 0.1, field_coarsen=field_coarsen)
         if slab_seconds:
-            options = replace(options, slab_count=max(64, int(math.ceil(s.horizon / slab_seconds))))
-            row["departure_window"] = args["departure_window"]
+            options = replace(options, slab_count=int(math.ceil(s.horizon / slab_seconds)))
+        row["departure_window"] = args["departure_window"]
         if engine_name != "local":
             engine.start()  # Ray and its workers, timed apart from planning
             row["engine_start_seconds"] = time.perf_counter() - t0
