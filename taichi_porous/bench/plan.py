@@ -105,6 +105,9 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
             while True:  # a child that dies (killed, out of memory) must not leave us waiting
                 try:
                     rows.append(q.get(timeout=1.0))
+                    row = rows[-1]  # a line per row as it comes (a 1000-agent row takes many minutes)
+                    print(f"bench: {n} agents ({name}): {row['status']}, {row['arrived']} arrived, "
+                          f"{row['wall_seconds']:.1f} s, peak {row['peak_rss_mb']:.0f} MB", file=sys.stderr, flush=True)
                     break
                 except queue.Empty:
                     if not p.is_alive():
