@@ -15,9 +15,10 @@ ARCH = click.option("--arch", type=click.Choice(["auto", "cpu", "cuda", "vulkan"
                     help="Taichi backend (default: env TAICHI_POROUS_ARCH or auto = CUDA if present, else CPU).")
 PRECISION = click.option("--precision", type=click.Choice(["f32", "f64"]), default=None, help="Float precision.")
 SLAB_SECONDS = click.option("--slab-seconds", type=click.FloatRange(min=0, min_open=True), default=None,
-                            help="Length of the prediction sets' time slabs (default: 64 slabs over the horizon, "
-                                 "or one per time step for centralized and sequential). Shorter slabs make the "
-                                 "sets tighter (a slab's sweep is v_max x its length) at a cost in time and memory.")
+                            help="Length of the prediction sets' time slabs (default: 64 slabs over the horizon; "
+                                 "one per time step for centralized and sequential; with updates, decentralized, "
+                                 "at most 3 separations at v_max). Shorter slabs make the sets tighter (a slab's "
+                                 "sweep is v_max x its length) at a cost in time and memory.")
 FIELD_COARSEN = click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
                              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): "
                                   "~N^3 x fewer unknowns; streamlines and paths still avoid the scenario grid's solid.")
@@ -451,8 +452,7 @@ def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, a
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True)
 @click.option("--engines", default="local", show_default=True, help="Comma-separated: local, ray (as bench plan).")
 @FIELD_COARSEN
-@click.option("--slab-seconds", type=click.FloatRange(min=0, min_open=True), default=2.0, show_default=True,
-              help="Slab length of the prediction sets.")
+@SLAB_SECONDS
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
 def bench_scale(agents, seed, update_interval, engines, field_coarsen, slab_seconds, as_json, arch):

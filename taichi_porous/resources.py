@@ -115,8 +115,8 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     n = grid.cells
     planar = grid.planar
     agents = scenario.agents
-    slabs = Slabs.cover(scenario.horizon, scenario.time_step, slab_target(scenario, options.slab_count, method),
-                        options.update_interval)
+    target = slab_target(scenario, options.slab_count, method, options.update_interval)
+    slabs = Slabs.cover(scenario.horizon, scenario.time_step, target, options.update_interval)
     k = slabs.count
 
     # grid fields: Context.solid (bool) + rasteriser mask (u8) and its to_numpy/astype copies;

@@ -81,3 +81,30 @@ def test_every_admissible_trajectory_stays_inside_dilated_prediction_set(seed, v
         idx = GRID.cell_of(probe)
         for k in {slabs.index(t), slabs.index(max(t - 1e-9, 0.0))}:
             assert marked[k, idx[:, 0], idx[:, 1], idx[:, 2]].all(), (t, k)
+
+
+def test_slab_target_with_updates_bounds_the_sweep_by_the_separation_within_a_budget():
+    """Decentralized with updates: slabs of at most UPDATE_SLAB_SWEEP separations at the fastest
+    v_max (at least 64 over the horizon), no more than the memory budget allows; without updates
+    64; a given count wins; the trajectory planners keep one slab per time step."""
+    from taichi_porous import scenario
+    from taichi_porous.bench.scenarios import random_city
+    from taichi_porous.planning import prediction
+
+    s = scenario.from_dict(random_city(4, 0, cells=(32, 32, 8), size=(2000.0, 2000.0, 120.0), towers=4,
+                                       departure_window=120.0))
+    v_max = max(a.v_max for a in s.agents)
+    longest = prediction.UPDATE_SLAB_SWEEP * s.separation / v_max
+    k = prediction.slab_target(s, None, "decentralized", 30.0)
+    assert k > 64 and s.horizon / k <= longest + 1e-9
+    slabs = Slabs.cover(s.horizon, s.time_step, k, 30.0)  # as the planner builds them: aligned to updates
+    assert slabs.duration <= longest + 1e-9 and (30.0 / slabs.duration) % 1 == 0
+    assert prediction.slab_target(s, None, "decentralized", None) == 64
+    assert prediction.slab_target(s, 99, "decentralized", 30.0) == 99
+    steps = int(np.ceil(s.horizon / s.time_step - 1e-9))
+    assert prediction.slab_target(s, None, "sequential", 30.0) == max(
+        64, min(steps, prediction.FINE_SLAB_BYTES // (3 * s.grid.cells)))
+    big = scenario.from_dict(random_city(4, 0, cells=(256, 256, 64), size=(2000.0, 2000.0, 120.0), towers=4,
+                                         departure_window=120.0))
+    assert prediction.slab_target(big, None, "decentralized", 30.0) == max(
+        64, prediction.UPDATE_SLAB_BYTES // (3 * big.grid.cells))

@@ -102,8 +102,8 @@ def test_bench_fleets_above_the_reference_keep_departure_rate_and_slab_length_an
     reference length; a fleet that cannot be placed comes back as an error row, not a crash."""
     from taichi_porous.bench import plan as bench_plan
 
-    assert bench_plan.city_for(1, bench_plan.SCALE_CITY)[1] == bench_plan.SCALE_CITY["slab_seconds"]  # at every N
-    city = dict(bench_plan.SCALE_CITY, cells=(32, 32, 8), reference=(1, 6.0), slab_seconds=None)
+    assert bench_plan.city_for(3, dict(bench_plan.SCALE_CITY, slab_seconds=2.5))[1] == 2.5  # given: at every N
+    city = dict(bench_plan.SCALE_CITY, cells=(32, 32, 8), reference=(1, 6.0))
     assert bench_plan.city_for(1, city)[0]["departure_window"] == 120.0 and bench_plan.city_for(1, city)[1] is None
     assert bench_plan.city_for(3, city) == ({**bench_plan.city_for(1, city)[0], "departure_window": 360.0}, 6.0)
     r = bench_plan.run([3], seed=1, city=city)

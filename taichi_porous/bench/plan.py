@@ -25,16 +25,14 @@ _TRAFFIC = {"start_spacing": 80.0, "after_arrival": "remove"}
 # fleet gets (a longer horizon in the default 64 slabs would coarsen every prediction set).
 PLAN_CITY = {"cells": (128, 128, 32), "size": (1000.0, 1000.0, 120.0), "departure_window": 60.0, **_TRAFFIC,
              "reference": (100, 3.0)}  # agents, slab s
-# With updates, 2 s slabs at every N: a held trajectory's slab sweep is v_max x slab long, and at
-# 6 s (90 m, the default 64 slabs) the agents near a held one had no plan, so 300 agents stopped at
-# t = 120 s with 26 arrived; at 2 s the whole flight is planned and 132 arrive (ad hoc, seed 0).
+# with updates the planner's default slabs (2 s here: prediction.slab_target) at every N
 SCALE_CITY = {"cells": (128, 128, 16), "size": (2000.0, 2000.0, 120.0), "towers": 48, "departure_window": 120.0,
-              **_TRAFFIC, "reference": (300, None), "slab_seconds": 2.0}
+              **_TRAFFIC, "reference": (300, None)}
 
 
 def city_for(agents: int, city: dict) -> tuple[dict, float | None]:
     """(``random_city`` arguments for ``agents`` in ``city``, slab length (s) or None for the
-    default count): the city's ``slab_seconds``, else above its reference fleet the reference's."""
+    planner's default): the city's ``slab_seconds``, else above its reference fleet the reference's."""
     args = dict(city)
     ref = args.pop("reference", None)
     slab = args.pop("slab_seconds", None)

@@ -56,20 +56,33 @@ class Slabs:
 
 
 FINE_SLAB_BYTES = 64 << 20  # count grid (int16) + scratch (uint8) allowed for time-step slabs
+UPDATE_SLAB_BYTES = 512 << 20  # the same, for the short slabs of decentralized planning with updates
+UPDATE_SLAB_SWEEP = 3.0  # with updates, a slab lasts at most this many separations at v_max
 
 
-def slab_target(scenario, slab_count: int | None, method: str = "decentralized") -> int:
-    """Target number of slabs: ``slab_count`` when given; else 64, or for the planners that know
-    the others' trajectories (centralized, sequential) one slab per time step while the count grid
-    and scratch stay under ``FINE_SLAB_BYTES``. A slab's union is conservative by v_max x its
-    duration, which known trajectories need not pay; prediction sets (decentralized) are wide
-    anyway and pay in vertices (the arc step shrinks with the slab)."""
+def slab_target(scenario, slab_count: int | None, method: str = "decentralized",
+                update_interval: float | None = None) -> int:
+    """Target number of slabs: ``slab_count`` when given; else 64, or more in two cases while the
+    count grid and scratch stay under a budget. The planners that know the others' trajectories
+    (centralized, sequential) get one slab per time step (``FINE_SLAB_BYTES``): a slab's union is
+    conservative by v_max x its duration, which known trajectories need not pay. Decentralized
+    planning with updates gets slabs of at most ``UPDATE_SLAB_SWEEP`` separations at the fastest
+    v_max (``UPDATE_SLAB_BYTES``): an agent that holds its trajectory at an update has its slab
+    sweep for a set, and one longer than that covers the agents near it (measured on the scale
+    bench city: 6 s slabs, 90 m sweeps, stopped 300 agents at t = 120 s; 2 s ones planned the
+    whole flight). Otherwise prediction sets are wide anyway and pay in vertices (the arc step
+    shrinks with the slab)."""
     if slab_count:
         return int(slab_count)
-    if method not in ("centralized", "sequential"):
-        return 64
-    steps = int(np.ceil(scenario.horizon / scenario.time_step - 1e-9))
-    return int(max(64, min(steps, FINE_SLAB_BYTES // (3 * scenario.grid.cells))))
+    budget = 3 * scenario.grid.cells
+    if method in ("centralized", "sequential"):
+        steps = int(np.ceil(scenario.horizon / scenario.time_step - 1e-9))
+        return int(max(64, min(steps, FINE_SLAB_BYTES // budget)))
+    if update_interval and scenario.separation > 0:
+        longest = UPDATE_SLAB_SWEEP * scenario.separation / max(a.v_max for a in scenario.agents)
+        wanted = int(np.ceil(scenario.horizon / max(longest, scenario.time_step) - 1e-9))
+        return int(max(64, min(wanted, UPDATE_SLAB_BYTES // budget)))
+    return 64
 
 
 def windows(family: Family, slabs: Slabs, t0: float, deadline: float, v_min: float, v_max: float,

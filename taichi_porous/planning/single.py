@@ -107,8 +107,8 @@ class Context:
     @staticmethod
     def build(scenario: Scenario, options: PlannerOptions, method: str = "decentralized") -> "Context":
         grid = scenario.grid
-        slabs = Slabs.cover(scenario.horizon, scenario.time_step, slab_target(scenario, options.slab_count, method),
-                            options.update_interval)
+        target = slab_target(scenario, options.slab_count, method, options.update_interval)
+        slabs = Slabs.cover(scenario.horizon, scenario.time_step, target, options.update_interval)
         # vertex spacing: half a cell, and fine enough that the speed lattice of one slab resolves
         # [v_min, v_max] (at least 4 admissible vertex counts per slab)
         arc_step = 0.5 * min(grid.spacing[: grid.ndim])
