@@ -199,6 +199,10 @@ def test_an_agent_covered_at_an_update_holds_its_trajectory_and_the_plan_stays_s
     assert flew and all(a.arrived_at is not None for a in flew)
     grounded = {a.id for a in p.agents} - {a.id for a in flew}
     assert grounded == {f["agent"] for f in p.failures}
+    # an agent is grounded only at the update before its departure: earlier failures are deferred
+    start = {a.id: a.start_time for a in s.agents}
+    assert all(f["time"] <= start[f["agent"]] < f["time"] + 15.0 for f in p.failures), p.failures
+    assert p.metrics["steering"].get("deferred_departures", 0) >= 1  # that rule was exercised too
     assert {c.name for c in report.checks if not c.ok} <= {"format"}
     checked = {c.name for c in report.checks if c.checked}
     assert {"separation", "clearance", "speed_max", "speed_min", "turn_rate", "climb"} <= checked

@@ -25,7 +25,9 @@ to it; two held trajectories are checked against each other exactly (closest app
 sampled linear motion, as flown, over the commit window and the next), since both are known. A
 held trajectory that meets one held above it is refused and its agent plans from its family at
 the top; if that fails too, it holds its trajectory when that is clear over the commit window
-alone, else planning stops.
+alone, else planning stops. An agent that departs after the next update and finds no plan now
+is not failed: it plans again at that update, like every agent (a plan found now would not be
+flown either).
 """
 from __future__ import annotations
 
@@ -274,10 +276,11 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         # the others now give way to it, and the kept ones are checked against each other. Another
         # agent whose set is covered moves to the top and the epoch's choices are made again (a
         # deterministic function of shared information, like the rest). When no order helps, one
-        # last pass places the agents below the blocked one without it: an agent still on the
-        # ground that has no plan stays there for good (not in the airspace; every agent knows it,
-        # by the same function of shared information; a later take-off would leave its
-        # start_time). One in the air cannot stop: then planning stops.
+        # last pass places the agents below the blocked one without it: an agent that departs
+        # before the next update and has no plan stays on the ground for good (not in the
+        # airspace; every agent knows it, by the same function of shared information; a later
+        # take-off would leave its start_time); one departing later plans again then. One in the
+        # air cannot stop: then planning stops.
         give_up = shrunk = False
         kept, refused = {}, set()  # agent id -> its last choice, held this epoch; ids that cannot hold it
         clear_now, short_hold = set(), set()  # refused ids clear over this window; those held over it only
@@ -287,7 +290,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         first_slab = ctx.slabs.index(t_u)
         reorders = 0
         for _ in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
-            choices, epoch_failures, to_keep = {}, [], []
+            choices, epoch_failures, to_keep, deferred = {}, [], [], set()
             placed = False
             if by_priority:
                 # an agent holding at its goal cannot give way: it ranks above every flying one;
@@ -351,7 +354,12 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         # trajectories held at that update are clear of each other over its window
                         forbidden[:, lookahead_end_slab:] = False
                     choice, reason = choose(ctx, a, st, fam, forbidden)
-                    if choice is None:
+                    if choice is None and t_end < a.start_time:
+                        # it departs after the next update and plans again then, from the sets
+                        # rebuilt there (a plan found now would not be flown either): not a
+                        # failure yet; its set stays in the count for those below it
+                        deferred.add(a.id)
+                    elif choice is None:
                         if by_priority:
                             reason = reason.replace("covered by the others'", "covered by the higher-priority agents'")
                             if st.airborne and pieces[a.id] and a.id not in landing:
@@ -367,7 +375,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         if by_priority and (st.airborne or not give_up):
                             break
                         continue
-                    choices[a.id] = choice
+                    else:
+                        choices[a.id] = choice
                 if by_priority:
                     with ctx.timer.phase("prediction_sets"):
                         mark(ctx, a, st, shared[a.id])
@@ -410,6 +419,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 continue
             reorders += 1
             rank[blocked] = min(rank.values()) - 1
+        if deferred:
+            ctx.steering["deferred_departures"] = ctx.steering.get("deferred_departures", 0) + len(deferred)
         for f in epoch_failures:
             f.pop("kept", None)
             if not states[f["agent"]].airborne:
