@@ -482,13 +482,14 @@ def _print_plan_rows(r: dict, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(r))
         return
-    click.echo(f"{'agents':>7} {'engine':>6} {'status':>10} {'arrived':>8} {'wall s':>8} {'first s':>8} "
-               f"{'peak MB':>8} {'solves':>7}  phases (s)")
+    click.echo(f"{'agents':>7} {'engine':>6} {'status':>10} {'arrived':>8} {'grounded':>8} {'wall s':>8} "
+               f"{'first s':>8} {'peak MB':>8} {'solves':>7}  phases (s)")
     for row in r["rows"]:
         ph = ", ".join(f"{k} {v:.2f}" for k, v in row["phases"].items())
         first = f"{row['first_wall_seconds']:>8.2f}" if "first_wall_seconds" in row else f"{'-':>8}"
         click.echo(f"{row['agents']:>7} {row['engine']:>6} {row['status']:>10} {row['arrived']:>8} "
-                   f"{row['wall_seconds']:>8.2f} {first} {row['peak_rss_mb']:>8.0f} {row.get('solves', '-'):>7}  {ph}")
+                   f"{row.get('grounded', '-'):>8} {row['wall_seconds']:>8.2f} {first} {row['peak_rss_mb']:>8.0f} "
+                   f"{row.get('solves', '-'):>7}  {ph}")
     if "growth_exponent" in r:
         click.echo(f"growth exponent of wall time in N: {r['growth_exponent']:.2f}")
     for name, by_n in r.get("wall_ratio", {}).items():

@@ -94,6 +94,7 @@ def test_bench_scale_rows_and_growth_exponent():
         assert row["status"] in ("solved", "infeasible") and row["wall_seconds"] > 0
         assert row["peak_rss_mb"] > 50 and row["phases"]["fields"] > 0
         assert row["verified"] == (row["status"] == "solved")
+        assert row["arrived"] + row["grounded"] + row["unfinished"] == row["agents"]
     assert np.isfinite(r["growth_exponent"])
 
 

@@ -13,6 +13,8 @@ import sys
 import time
 from dataclasses import replace
 
+import numpy as np
+
 from ..resources import peak_rss_bytes
 
 
@@ -79,6 +81,9 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
         row["first_wall_seconds"] = walls[0]
     out.put({**row, "status": plan.status,
              "arrived": sum(a.arrived_at is not None for a in plan.agents),
+             # never in the airspace (no plan at take-off), and in it without arriving (planning stopped)
+             "grounded": sum(not np.isfinite(a.positions[:, 0]).any() for a in plan.agents),
+             "unfinished": sum(a.arrived_at is None and np.isfinite(a.positions[:, 0]).any() for a in plan.agents),
              "verified": report.ok, "failed_checks": [c.name for c in report.checks if not c.ok],
              "wall_seconds": walls[-1], "phases": phases,
              "solves": plan.metrics["solver"]["solves"], "steering": plan.metrics.get("steering"),
@@ -113,10 +118,8 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
             p.join()
     out = {"grid": list(city["cells"]), "size_m": list(city["size"]), "update_interval": update_interval,
            "repeats": repeats, "field_coarsen": field_coarsen, "rows": rows}
-    base = [r for r in rows if r["engine"] == engines[0]]
+    base = [r for r in rows if r["engine"] == engines[0] and r["status"] != "error"]  # an error row times nothing
     if len(base) >= 2:
-        import numpy as np
-
         x = np.log([r["agents"] for r in base])
         y = np.log([r["wall_seconds"] for r in base])
         out["growth_exponent"] = float(np.polyfit(x, y, 1)[0])
