@@ -98,7 +98,7 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     TAICHI_POROUS_PRECISION, else f32). Pure arithmetic: nothing is allocated, Taichi is not
     initialised."""
     from .kernels.multigrid import layouts
-    from .planning.prediction import Slabs, slab_target
+    from .planning.prediction import plan_slabs
 
     if method not in METHODS:
         raise ValueError(f"method {method!r}: expected one of {', '.join(METHODS)}")
@@ -115,8 +115,7 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     n = grid.cells
     planar = grid.planar
     agents = scenario.agents
-    target = slab_target(scenario, options.slab_count, method, options.update_interval)
-    slabs = Slabs.cover(scenario.horizon, scenario.time_step, target, options.update_interval)
+    slabs = plan_slabs(scenario, options.slab_count, method, options.update_interval)
     k = slabs.count
 
     # grid fields: Context.solid (bool) + rasteriser mask (u8) and its to_numpy/astype copies;

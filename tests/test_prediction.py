@@ -97,7 +97,7 @@ def test_slab_target_with_updates_bounds_the_sweep_by_the_separation_within_a_bu
     longest = prediction.UPDATE_SLAB_SWEEP * s.separation / v_max
     k = prediction.slab_target(s, None, "decentralized", 30.0)
     assert k > 64 and s.horizon / k <= longest + 1e-9
-    slabs = Slabs.cover(s.horizon, s.time_step, k, 30.0)  # as the planner builds them: aligned to updates
+    slabs = prediction.plan_slabs(s, None, "decentralized", 30.0)  # as the planner builds them: aligned to updates
     assert slabs.duration <= longest + 1e-9 and (30.0 / slabs.duration) % 1 == 0
     assert prediction.slab_target(s, None, "decentralized", None) == 64
     assert prediction.slab_target(s, 99, "decentralized", 30.0) == 99

@@ -6,12 +6,10 @@ the growth exponent of wall time in N (least squares in log-log)."""
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing as mp
 import queue
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -45,7 +43,7 @@ def city_for(agents: int, city: dict) -> tuple[dict, float | None]:
 
 def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, field_coarsen, out) -> None:
     from .. import runtime, scenario
-    from ..cli import _planner_options, run_plan
+    from ..cli import _planner_options, _slab_count, run_plan
     from ..engine import engine_for
     from .scenarios import random_city
 
@@ -56,9 +54,8 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
     try:
         args, slab_seconds = city_for(agents, city)
         s = scenario.from_dict(random_city(agents, seed, **args))
-        options = _planner_options(32, update_interval, 0.1, field_coarsen=field_coarsen)
-        if slab_seconds:
-            options = replace(options, slab_count=int(math.ceil(s.horizon / slab_seconds)))
+        options = _planner_options(32, update_interval, 0.1, field_coarsen=field_coarsen,
+                                   slab_count=_slab_count(s, slab_seconds))
         row["departure_window"] = args["departure_window"]
         if engine_name != "local":
             engine.start()  # Ray and its workers, timed apart from planning

@@ -422,8 +422,8 @@ class PoissonSolver:
                     raise
                 # The W-cycle's second coarse visit iterates a coarse cycle whose rediscretised
                 # operators can over-correct past 2 on high contrasts (risk fields next to solid):
-                # then the preconditioner is indefinite and CG breaks down (about 1 in 20 risk-
-                # steered city fields). A V-cycle is SPD whatever the coarse operators: CG
+                # then the preconditioner is indefinite and CG breaks down (1 in 8 to 1 in 20
+                # risk-steered city fields). A V-cycle is SPD whatever the coarse operators: CG
                 # converges, in about 1.5x the iterations. The residual history restarts.
                 ws, bnorm = self._load(kappa64, fixed, start)
                 ws.mg.gamma = 1

@@ -85,6 +85,13 @@ def slab_target(scenario, slab_count: int | None, method: str = "decentralized",
     return 64
 
 
+
+def plan_slabs(scenario, slab_count: int | None, method: str, update_interval: float | None) -> Slabs:
+    """The slabs a planner of ``method`` uses on ``scenario`` (``slab_target``, aligned to the updates)."""
+    target = slab_target(scenario, slab_count, method, update_interval)
+    return Slabs.cover(scenario.horizon, scenario.time_step, target, update_interval)
+
+
 def windows(family: Family, slabs: Slabs, t0: float, deadline: float, v_min: float, v_max: float,
             after_arrival: str = "hold", present_from: float | None = None) -> np.ndarray:
     """(C, K, 2) float32 arc windows [lo, hi] per candidate and slab; lo > hi marks an empty window

@@ -18,7 +18,7 @@ from ..runtime import Timer
 from ..scenario import Agent, Scenario
 from .field import FieldOptions, field_grid, solve_field
 from .paths import Family, arc_lengths, build_family, resample
-from .prediction import Slabs, mark_radius, slab_target, windows
+from .prediction import Slabs, mark_radius, plan_slabs, windows
 
 
 @dataclass(frozen=True)
@@ -107,8 +107,7 @@ class Context:
     @staticmethod
     def build(scenario: Scenario, options: PlannerOptions, method: str = "decentralized") -> "Context":
         grid = scenario.grid
-        target = slab_target(scenario, options.slab_count, method, options.update_interval)
-        slabs = Slabs.cover(scenario.horizon, scenario.time_step, target, options.update_interval)
+        slabs = plan_slabs(scenario, options.slab_count, method, options.update_interval)
         # vertex spacing: half a cell, and fine enough that the speed lattice of one slab resolves
         # [v_min, v_max] (at least 4 admissible vertex counts per slab)
         arc_step = 0.5 * min(grid.spacing[: grid.ndim])
