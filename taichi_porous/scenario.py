@@ -261,6 +261,7 @@ _TOP = {
     "obstacles": (_tables("obstacles"), ()),
     "events": (_tables("events"), ()),
 }
+COORDINATE_MAX = 1e7  # m
 _DOMAIN = {"min": (_V3, REQUIRED), "max": (_V3, REQUIRED), "cells": (_CELLS, None), "cell_size": (_CELL_SIZE, None)}
 _AGENT = {
     "id": (_TEXT, REQUIRED),
@@ -417,6 +418,11 @@ def from_dict(doc: dict, path=Path("<scenario>"), data_dir: Path | None = None) 
     ext = [h - l for l, h in zip(lo, hi)]
     need(all(math.isfinite(e) for e in ext) and ext[0] > 0 and ext[1] > 0 and ext[2] >= 0, "max",
          f"max > min on x and y, max >= min on z (equal: planar), finite extent; min is {list(lo)}")
+    # a local frame: float64 cell centres lose metre precision far beyond it (a domain min of
+    # -5.8e17 m put a start inside the domain outside its grid)
+    for key, corner in (("min", lo), ("max", hi)):
+        need(all(abs(x) <= COORDINATE_MAX for x in corner), key,
+             f"coordinates within +-{COORDINATE_MAX:g} m (a local frame; see geo_origin)")
     planar = ext[2] == 0
     axes = 2 if planar else 3
     need((dom["cells"] is None) != (dom["cell_size"] is None), "cells", "exactly one of cells or cell_size",
