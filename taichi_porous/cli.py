@@ -38,6 +38,9 @@ class _Group(click.Group):
     """Turns known errors into one line and an exit code; never a traceback for bad input."""
 
     def invoke(self, ctx):
+        from . import interrupt
+
+        interrupt.install()
         try:
             return super().invoke(ctx)
         except InputError as e:
@@ -161,16 +164,22 @@ def run_plan(s, method, options, progress=None, priority_order=None, engine=None
 
     from importlib import import_module
 
-    from . import __version__, runtime, verify
+    from . import __version__, interrupt, runtime, verify
 
     planner = import_module(f"taichi_porous.planning.{method}").plan
     if method in ("sequential", "decentralized"):
         planner = partial(planner, order=priority_order)
     if engine is not None:
         planner = partial(planner, engine=engine)
+    def say(msg):  # also where a swallowed Ctrl-C surfaces (interrupt.py)
+        interrupt.check()
+        if progress:
+            progress(msg)
+
     t0 = time.perf_counter()
-    result = planner(s, options, progress=progress)
+    result = planner(s, options, progress=say)
     wall = time.perf_counter() - t0
+    interrupt.check()
     plan = result.plan
     report = verify.verify(s, json.loads(json.dumps(plan.to_dict())))
     metrics = dict(plan.metrics)

@@ -165,6 +165,43 @@ def test_sigint_keeps_previous_plan_one_line_exit_130(tmp_path, previous_plan):
     assert temporaries(out) == []
 
 
+class _InterruptedLookup:
+    """An attribute whose lookup is interrupted by Ctrl-C (the signal is handled inside it)."""
+
+    @property
+    def _is_taichi_class(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)  # the handler raises here
+        return True
+
+
+def test_ctrl_c_that_taichi_swallows_still_stops_the_run_and_keeps_the_previous_file(tmp_path):
+    """Taichi's compiler swallows a KeyboardInterrupt raised inside its bare ``except: pass``
+    blocks (``is_taichi_class``, called for every expression it compiles); the CLI's handler records
+    the signal, so the next progress step raises again and no output replaces its file."""
+    from taichi.lang import util as ti_util
+
+    from taichi_porous import interrupt
+
+    previous = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    interrupt.install()
+    try:
+        assert ti_util.is_taichi_class(_InterruptedLookup()) is False  # swallowed by Taichi
+        out = tmp_path / "plan.json"
+        out.write_text("previous")
+        with pytest.raises(KeyboardInterrupt):
+            with atomic_path(out) as tmp:
+                tmp.write_text("new")
+        assert out.read_text() == "previous" and temporaries(out) == []
+        s = scenario.from_dict(random_planar(2, seed=1, cells=(32, 32, 1)))
+        with pytest.raises(KeyboardInterrupt):
+            cli.run_plan(s, "sequential", cli._planner_options(16, None, 0.1))
+    finally:
+        interrupt.reset()
+        signal.signal(signal.SIGINT, previous)
+
+
 def test_sigkill_keeps_previous_plan(tmp_path, previous_plan):
     """SIGKILL mid-run (no handler runs): the plan file is the previous one or a complete new one.
     Killed during planning, before any write started, no temporary file exists either."""

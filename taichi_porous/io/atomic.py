@@ -7,6 +7,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from .. import interrupt
+
 
 @contextlib.contextmanager
 def atomic_path(path):
@@ -23,6 +25,7 @@ def atomic_path(path):
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output is an ordinary file
+        interrupt.check()  # a Ctrl-C that something swallowed still keeps the previous file
         os.replace(tmp, path)
     finally:
         if tmp.exists():
