@@ -110,22 +110,21 @@ def resample(polylines: np.ndarray, count: int) -> np.ndarray:
 
 def _resample_dense(polylines: np.ndarray, count: int) -> np.ndarray:
     """``resample`` of (C, S >= 2, 3) polylines without padding (every row uses all S vertices):
-    the smoothing resamples these at every filter width, and the padding logic cost ~20 %."""
+    the smoothing resamples these at every filter width. One ``np.interp`` per coordinate over all
+    rows, offset so that they never interleave (2.6x faster than a searchsorted and gathers on
+    the smoothing's inputs; the offsets cost ~1e-12 m)."""
     c, s, _ = polylines.shape
     d = np.diff(polylines, axis=1)
     cum = np.zeros((c, s))
     np.cumsum(np.sqrt(np.einsum("cpk,cpk->cp", d, d)), axis=1, out=cum[:, 1:])
     total = cum[:, -1]
-    targets = np.linspace(0.0, 1.0, count)[None, :] * total[:, None]
-    offset = (np.arange(c) * (2.0 * total.max() + 10.0))[:, None]  # rows never interleave
-    row0 = (np.arange(c) * s)[:, None]
-    i = np.searchsorted((cum + offset).ravel(), (targets + offset).ravel(), side="right").reshape(c, count) - 1 - row0
-    np.clip(i, 0, s - 2, out=i)
-    a = np.take_along_axis(cum, i, 1)
-    b = np.take_along_axis(cum, i + 1, 1)
-    w = np.clip((targets - a) / np.maximum(b - a, 1e-15), 0.0, 1.0)[..., None]
+    offset = np.arange(c) * (2.0 * total.max() + 10.0)
+    key = (cum + offset[:, None]).ravel()
+    targets = (np.linspace(0.0, 1.0, count)[None, :] * total[:, None] + offset[:, None]).ravel()
     flat = polylines.reshape(-1, 3)
-    out = flat[i + row0] * (1 - w) + flat[i + row0 + 1] * w
+    out = np.empty((c, count, 3))
+    for k in range(3):
+        out[..., k] = np.interp(targets, key, flat[:, k]).reshape(c, count)
     out[:, -1] = polylines[:, -1]
     return out
 
@@ -209,7 +208,8 @@ def _gaussian_filter(x: np.ndarray, sigma: float) -> np.ndarray:
     if r <= 32:
         return gaussian_filter1d(x, sigma, axis=1, mode="nearest")
     w = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    padded = np.pad(x, ((0, 0), (r, r), (0, 0)), mode="edge")
+    # np.pad's "edge" mode, without its per-call overhead (a third of this function's time)
+    padded = np.concatenate([np.repeat(x[:, :1], r, axis=1), x, np.repeat(x[:, -1:], r, axis=1)], axis=1)
     # the "valid" part of the linear convolution, by scipy.fft (scipy.signal costs ~50 MB to import)
     n = fft.next_fast_len(padded.shape[1] + w.size - 1, real=True)
     full = fft.irfft(fft.rfft(padded, n, axis=1) * fft.rfft(w / w.sum(), n)[None, :, None], n, axis=1)
