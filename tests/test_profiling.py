@@ -1,6 +1,7 @@
 """profiling.profile / onboard on a small scenario: each runs in its own spawned process (the kernel
 profiler is a ti.init option; onboard needs a one-thread runtime), so these tests also check that
 results and errors cross the process boundary."""
+import json
 import math
 
 import numpy as np
@@ -96,6 +97,7 @@ def test_bench_scale_rows_and_growth_exponent():
         assert row["verified"] == (row["status"] == "solved")
         assert row["arrived"] + row["grounded"] + row["unfinished"] == row["agents"]
     assert np.isfinite(r["growth_exponent"])
+    assert json.loads(json.dumps(r)) == r  # what `--json` prints (numpy integers made it crash)
 
 
 def test_bench_fleets_above_the_reference_keep_departure_rate_and_slab_length_and_errors_are_rows():

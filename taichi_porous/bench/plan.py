@@ -79,8 +79,8 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
     out.put({**row, "status": plan.status,
              "arrived": sum(a.arrived_at is not None for a in plan.agents),
              # never in the airspace (no plan at take-off), and in it without arriving (planning stopped)
-             "grounded": sum(not np.isfinite(a.positions[:, 0]).any() for a in plan.agents),
-             "unfinished": sum(a.arrived_at is None and np.isfinite(a.positions[:, 0]).any() for a in plan.agents),
+             "grounded": sum(not bool(np.isfinite(a.positions[:, 0]).any()) for a in plan.agents),
+             "unfinished": sum(bool(a.arrived_at is None and np.isfinite(a.positions[:, 0]).any()) for a in plan.agents),
              "verified": report.ok, "failed_checks": [c.name for c in report.checks if not c.ok],
              "wall_seconds": walls[-1], "phases": phases,
              "solves": plan.metrics["solver"]["solves"], "steering": plan.metrics.get("steering"),
