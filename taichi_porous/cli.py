@@ -34,6 +34,21 @@ def _err(msg: str) -> None:
     click.echo(f"error: {msg}", err=True)
 
 
+def _json(obj, indent=None) -> str:
+    """A command's ``--json`` output: numpy scalars and arrays as their Python values (a numpy
+    integer in a bench row once crashed ``--json`` at the end of an hour-long run)."""
+    def plain(o):
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        raise TypeError(f"{type(o).__name__} is not JSON serializable")
+
+    return json.dumps(obj, indent=indent, default=plain)
+
+
 class _Group(click.Group):
     """Turns known errors into one line and an exit code; never a traceback for bad input."""
 
@@ -420,7 +435,7 @@ def bench_solve(n, repeats, as_json, arch):
     from .bench import solve
 
     r = solve.run(n=n, repeats=repeats)
-    click.echo(json.dumps(r, indent=None if as_json else 2))
+    click.echo(_json(r, indent=None if as_json else 2))
 
 
 @bench.command(name="trace")
@@ -433,7 +448,7 @@ def bench_trace(seeds, as_json, arch):
     from .bench import trace
 
     r = trace.run(seeds=seeds)
-    click.echo(json.dumps(r, indent=None if as_json else 2))
+    click.echo(_json(r, indent=None if as_json else 2))
 
 
 @bench.command(name="plan")
@@ -489,7 +504,7 @@ def _engines(text: str) -> tuple:
 
 def _print_plan_rows(r: dict, as_json: bool) -> None:
     if as_json:
-        click.echo(json.dumps(r))
+        click.echo(_json(r))
         return
     click.echo(f"{'agents':>7} {'engine':>6} {'status':>10} {'arrived':>8} {'grounded':>8} {'wall s':>8} "
                f"{'first s':>8} {'peak MB':>8} {'solves':>7}  phases (s)")
@@ -574,7 +589,7 @@ def surrogate_check(basis_path, scenario_paths, as_json, arch):
                "median_guess_error": float(np.median([r["guess_error"] for r in rows])),
                "rows": rows}
     if as_json:
-        click.echo(json.dumps(summary))
+        click.echo(_json(summary))
         return
     for r in rows:
         click.echo(f"{r['scenario']}:{r['agent']}: iterations {r['cold_iterations']} -> {r['warm_iterations']}, "
@@ -603,7 +618,7 @@ def profile_cmd(scenario_path, method, update_interval, onboard_agent, field_coa
         _agent_or_fail(s, onboard_agent, scenario_path)
     r = profiling.profile(s, method, _planner_options(64, update_interval, 0.1, field_coarsen=field_coarsen),
                           onboard_agent, arch=arch)
-    click.echo(json.dumps(r, default=str) if as_json else profiling.format_profile(r))
+    click.echo(_json(r) if as_json else profiling.format_profile(r))
 
 
 @main.group()
@@ -626,7 +641,7 @@ def reproduce_table1(agents, trials, seed, milp_time_limit, as_json, arch):
     from . import reproduce as rep
 
     r = rep.table1(counts, trials, seed, milp_time_limit, progress=lambda m: click.echo(m, err=True))
-    click.echo(json.dumps(r) if as_json else rep.format_rows(
+    click.echo(_json(r) if as_json else rep.format_rows(
         r["rows"], ["agents", "trials", "both_solved", "normalized_cost", "milp_seconds", "pde_seconds", "paper"])
         + f"\nPDE faster than the MILP from N = {r['crossover_agents']} on (of the N run)")
 
@@ -640,7 +655,7 @@ def reproduce_table3(as_json, arch):
     from . import reproduce as rep
 
     r = rep.table3()
-    click.echo(json.dumps(r) if as_json else rep.format_rows(
+    click.echo(_json(r) if as_json else rep.format_rows(
         r["rows"], ["update_interval", "status", "mission_time", "compute_seconds", "normalized_cost", "paper", "failure"]))
 
 
@@ -653,7 +668,7 @@ def reproduce_fig6(as_json, arch):
     from . import reproduce as rep
 
     r = rep.fig6()
-    click.echo(json.dumps(r) if as_json else rep.format_rows(
+    click.echo(_json(r) if as_json else rep.format_rows(
         r["rows"], ["method", "update_interval", "status", "total_length", "min_separation", "densest_time",
                     "compute_seconds"]))
 

@@ -141,3 +141,20 @@ def test_gpu_script_reports_each_arch_and_an_unavailable_one_as_a_row():
     assert cpu["solve_iterations"] > 0 and cpu["trace_steps_per_second"] > 0 and cpu["solve_seconds"] > 0
     assert "error" in bad and "no-such-arch" in bad["error"]
     assert "MGPCG 16^3 s" in gpu._table(r)
+
+
+def test_json_outputs_take_numpy_values_and_profile_json_parses():
+    """Every ``--json`` goes through ``cli._json``: numpy scalars and arrays come out as plain JSON
+    values (not strings, not a crash); ``profile --onboard --json`` parses whole."""
+    from click.testing import CliRunner
+
+    from taichi_porous import cli
+
+    doc = {"n": np.int64(3), "x": np.float32(0.5), "ok": np.bool_(True), "v": np.arange(3)}
+    assert json.loads(cli._json(doc)) == {"n": 3, "x": 0.5, "ok": True, "v": [0, 1, 2]}
+    with pytest.raises(TypeError):
+        cli._json({"s": {1, 2}})
+    r = CliRunner().invoke(cli.main, ["profile", "scenarios/paper-fig11.toml", "--onboard", "green", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["mode"] == "onboard" and out["agent"] == "green" and out["wall_seconds"] > 0
