@@ -186,6 +186,7 @@ def run_plan(s, method, options, progress=None, priority_order=None, engine=None
         planner = partial(planner, order=priority_order)
     if engine is not None:
         planner = partial(planner, engine=engine)
+
     def say(msg):  # also where a swallowed Ctrl-C surfaces (interrupt.py)
         interrupt.check()
         if progress:

@@ -2,10 +2,11 @@
 
 Taichi's kernel compiler runs Python code inside bare ``except: pass`` blocks (for instance
 ``taichi.lang.util.is_taichi_class``, called for every expression it transforms): a
-KeyboardInterrupt raised there is swallowed. A SIGINT during compilation (a cold offline cache, as
-on a fresh clone) was then ignored and the run went on to finish and write its output (seen once
-in five fresh-clone test runs). The CLI's handler records the signal as well as raising, and
-``check()``, called at every progress step and before an output replaces its file, raises again.
+KeyboardInterrupt raised there is swallowed, so a SIGINT during compilation (a cold offline cache,
+as on a fresh clone) can be lost and the run go on to finish and write its output (the likely
+cause of a fresh-clone test that once saw exit 0 instead of 130). The CLI's handler records the
+signal as well as raising, and ``check()``, called at every progress step and before an output
+replaces its file, raises again.
 """
 from __future__ import annotations
 
