@@ -76,11 +76,12 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
     phases["verification"] = walls[-1] - plan.metrics["wall_seconds"]
     if repeats > 1:
         row["first_wall_seconds"] = walls[0]
+    flew = [bool(np.isfinite(a.positions[:, 0]).any()) for a in plan.agents]  # else null rows: no plan at take-off
     out.put({**row, "status": plan.status,
              "arrived": sum(a.arrived_at is not None for a in plan.agents),
-             # never in the airspace (no plan at take-off), and in it without arriving (planning stopped)
-             "grounded": sum(not bool(np.isfinite(a.positions[:, 0]).any()) for a in plan.agents),
-             "unfinished": sum(bool(a.arrived_at is None and np.isfinite(a.positions[:, 0]).any()) for a in plan.agents),
+             # never in the airspace, and in it without arriving (planning stopped)
+             "grounded": flew.count(False),
+             "unfinished": sum(f and a.arrived_at is None for f, a in zip(flew, plan.agents)),
              "verified": report.ok, "failed_checks": [c.name for c in report.checks if not c.ok],
              "wall_seconds": walls[-1], "phases": phases,
              "solves": plan.metrics["solver"]["solves"], "steering": plan.metrics.get("steering"),

@@ -85,7 +85,6 @@ def slab_target(scenario, slab_count: int | None, method: str = "decentralized",
     return 64
 
 
-
 def plan_slabs(scenario, slab_count: int | None, method: str, update_interval: float | None) -> Slabs:
     """The slabs a planner of ``method`` uses on ``scenario`` (``slab_target``, aligned to the updates)."""
     target = slab_target(scenario, slab_count, method, update_interval)
