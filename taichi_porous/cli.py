@@ -19,6 +19,12 @@ SLAB_SECONDS = click.option("--slab-seconds", type=click.FloatRange(min=0, min_o
                                  "one per time step for centralized and sequential; with updates, decentralized, "
                                  "at most 3 separations at v_max). Shorter slabs make the sets tighter (a slab's "
                                  "sweep is v_max x its length) at a cost in time and memory.")
+ROUND_UPDATE = click.option("--round-update", type=click.Choice(["sequential", "batched", "simultaneous"]),
+                            default="sequential", show_default=True,
+                            help="Decentralized family rounds: each steered field sees the sets replaced before it "
+                                 "(sequential), or consecutive agents whose sets are apart are steered together "
+                                 "(batched), or every field sees the previous round's (simultaneous); the last two "
+                                 "run a round's fields in parallel on --engine processes or ray.")
 FIELD_COARSEN = click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
                              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): "
                                   "~N^3 x fewer unknowns; streamlines and paths still avoid the scenario grid's solid.")
@@ -150,13 +156,13 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
 
 
 def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None,
-                     field_coarsen=1, slab_count=None):
+                     field_coarsen=1, slab_count=None, round_update="sequential"):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
     return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate, coarsen=field_coarsen),
                           update_interval=update_interval, slab_count=slab_count,
-                          family_slack=slack, inspect=inspect, yield_to=yield_to)
+                          family_slack=slack, inspect=inspect, yield_to=yield_to, round_update=round_update)
 
 
 def _slab_count(s, slab_seconds):
@@ -264,19 +270,22 @@ def _summary(plan, report) -> str:
 @click.option("--max-memory", default=None, help="Memory budget, e.g. 8G (default: half of physical memory).")
 @click.option("--surrogate", "basis_path", type=click.Path(dir_okay=False), default=None,
               help="POD basis (`surrogate build`): every Darcy solve starts from its reduced solution.")
-@click.option("--engine", "engine_name", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-              help="Where the agents' fields run: this process, or Ray workers (pip install taichi-porous[ray]).")
+@click.option("--engine", "engine_name", type=click.Choice(["local", "processes", "ray"]), default="local",
+              show_default=True, help="Where the agents' fields run: this process, worker processes of this machine, "
+              "or Ray workers (pip install taichi-porous[ray]).")
 @click.option("--address", default=None, help="Ray cluster to join (auto, ray://HOST:10001); default: a local instance.")
 @click.option("--workers", type=click.IntRange(1, 100000), default=None,
-              help="Ray workers (default: one per CPU of the cluster, one Taichi thread each).")
+              help="Worker processes or Ray workers (default: one per CPU of the machine or cluster, one Taichi "
+              "thread each).")
 @FIELD_COARSEN
 @SLAB_SECONDS
+@ROUND_UPDATE
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
 def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, yield_to,
          rrd_path, png_path, data_dir, max_memory, basis_path, engine_name, address, workers, field_coarsen,
-         slab_seconds, quiet, arch, precision):
+         slab_seconds, round_update, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
     from . import resources
 
@@ -302,7 +311,7 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     order = priority_order.split(",") if priority_order else None
     options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
                                yield_to=yield_to, surrogate=basis, field_coarsen=field_coarsen,
-                               slab_count=slab_count)
+                               slab_count=slab_count, round_update=round_update)
     engine = _engine(engine_name, address, workers, method)
     try:
         p, report, inspection = run_plan(s, method, options, progress, order, engine)
@@ -328,8 +337,10 @@ def _engine(name, address, workers, method):
     if name == "local":
         if address or workers:
             raise InputError("<command line>", "--address" if address else "--workers", address or workers,
-                             "--engine ray")
+                             "--engine ray" if address else "--engine processes or ray")
         return None
+    if name == "processes" and address:
+        raise InputError("<command line>", "--address", address, "--engine ray")
     if method == "milp":
         raise InputError("<command line>", "--engine", name, "local with --method milp (one MILP, no per-agent work)")
     try:
@@ -457,36 +468,41 @@ def bench_trace(seeds, as_json, arch):
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=None)
 @click.option("--engines", default="local", show_default=True,
-              help="Comma-separated: local, ray. With two, each N runs with both and the wall-time ratio is printed.")
+              help="Comma-separated: local, processes, ray. With two or more, each N runs with each, and the wall-time "
+              "ratio to the first is printed.")
 @click.option("--repeats", type=click.IntRange(1, 10), default=1, show_default=True,
               help="Plans per process; the last is reported, the first's wall time apart (first calls of Taichi).")
 @FIELD_COARSEN
+@ROUND_UPDATE
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, as_json, arch):
+def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, round_update, as_json, arch):
     """Decentralized planning on a random 128x128x32 city: time per phase and peak memory per N."""
     from .bench import plan as bench_plan_mod
 
     _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, engines=_engines(engines),
-                                        repeats=repeats, field_coarsen=field_coarsen), as_json)
+                                        repeats=repeats, field_coarsen=field_coarsen, round_update=round_update),
+                     as_json)
 
 
 @bench.command(name="scale")
 @click.option("--agents", default="100,300,1000", show_default=True, help="Comma-separated agent counts.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--update-interval", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True)
-@click.option("--engines", default="local", show_default=True, help="Comma-separated: local, ray (as bench plan).")
+@click.option("--engines", default="local", show_default=True, help="Comma-separated: local, processes, ray (as bench plan).")
 @FIELD_COARSEN
 @SLAB_SECONDS
+@ROUND_UPDATE
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_scale(agents, seed, update_interval, engines, field_coarsen, slab_seconds, as_json, arch):
+def bench_scale(agents, seed, update_interval, engines, field_coarsen, slab_seconds, round_update, as_json, arch):
     """Decentralized planning with updates on a random 128x128x16 city of 2 km: time, memory, growth."""
     from .bench import plan as bench_plan_mod
 
     city = dict(bench_plan_mod.SCALE_CITY, slab_seconds=slab_seconds)
     _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, city,
-                                        _engines(engines), field_coarsen=field_coarsen), as_json)
+                                        _engines(engines), field_coarsen=field_coarsen, round_update=round_update),
+                     as_json)
 
 
 def _engines(text: str) -> tuple:
@@ -507,14 +523,15 @@ def _print_plan_rows(r: dict, as_json: bool) -> None:
     if as_json:
         click.echo(_json(r))
         return
-    click.echo(f"{'agents':>7} {'engine':>6} {'status':>10} {'arrived':>8} {'grounded':>8} {'wall s':>8} "
-               f"{'first s':>8} {'peak MB':>8} {'solves':>7}  phases (s)")
+    # peak MB: the driver's; workers MB: its workers' peaks added up
+    click.echo(f"{'agents':>7} {'engine':>9} {'status':>10} {'arrived':>8} {'grounded':>8} {'wall s':>8} "
+               f"{'first s':>8} {'peak MB':>8} {'workers MB':>10} {'solves':>7}  phases (s)")
     for row in r["rows"]:
         ph = ", ".join(f"{k} {v:.2f}" for k, v in row["phases"].items())
         first = f"{row['first_wall_seconds']:>8.2f}" if "first_wall_seconds" in row else f"{'-':>8}"
-        click.echo(f"{row['agents']:>7} {row['engine']:>6} {row['status']:>10} {row['arrived']:>8} "
+        click.echo(f"{row['agents']:>7} {row['engine']:>9} {row['status']:>10} {row['arrived']:>8} "
                    f"{row.get('grounded', '-'):>8} {row['wall_seconds']:>8.2f} {first} {row['peak_rss_mb']:>8.0f} "
-                   f"{row.get('solves', '-'):>7}  {ph}")
+                   f"{row.get('workers_peak_rss_mb', 0):>10.0f} {row.get('solves', '-'):>7}  {ph}")
     if "growth_exponent" in r:
         click.echo(f"growth exponent of wall time in N: {r['growth_exponent']:.2f}")
     for name, by_n in r.get("wall_ratio", {}).items():

@@ -1,4 +1,5 @@
-"""Where the per-agent work of a plan runs: in this process (``Local``) or on Ray workers (``RayEngine``).
+"""Where the per-agent work of a plan runs: in this process (``Local``), on worker processes of this
+machine (``process_engine.ProcessEngine``) or on Ray workers (``RayEngine``).
 
 Guarantee: an engine changes where an agent's candidate family is computed, never what it is. A
 family is a deterministic function of (scenario, options, agent, state, risk field, warm start),
@@ -13,13 +14,16 @@ one agent, its state, its risk field (float32 (nx, ny, nz), or None) and its war
 """
 from __future__ import annotations
 
+import os
 import time
 import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
-ENGINES = ("local", "ray")
+from .resources import peak_rss_bytes
+
+ENGINES = ("local", "processes", "ray")
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,39 @@ class Local:
         pass
 
 
+def _jobs(ctx, tasks: list[FamilyTask]) -> list[tuple]:
+    """(task, the warm starts it reads) for a worker: the driver's warm starts go out with each task."""
+    return [(t, {k: ctx.warm_starts[k] for k in t.warm_keys() if k in ctx.warm_starts}) for t in tasks]
+
+
+def _absorb(ctx, tasks: list[FamilyTask], results: list, worker_seconds: dict, map_wall: float,
+            worker_peaks: dict) -> list[tuple]:
+    """[(shared, own)] from workers' ``_Worker.family`` results, in task order (so the warm starts
+    and records end as they would locally); adds the workers' phase seconds to ``worker_seconds``
+    and keeps each worker's peak resident size (bytes) in ``worker_peaks`` (by process id)."""
+    out = []
+    for t, (shared, own, warm, iterations, residuals, inspection, seconds, (pid, peak)) in zip(tasks, results):
+        worker_peaks[pid] = max(worker_peaks.get(pid, 0), peak)
+        ctx.warm_starts.update(warm)
+        ctx.solver_iterations.extend(iterations)
+        ctx.solver_residuals.extend(residuals)
+        if inspection is not None and ctx.inspect and t.agent.id not in ctx.inspection:
+            ctx.inspection[t.agent.id] = inspection
+        for k, v in seconds.items():
+            worker_seconds[k] = worker_seconds.get(k, 0.0) + v
+        out.append((shared, own))
+    worker_seconds["map_wall"] = worker_seconds.get("map_wall", 0.0) + map_wall
+    return out
+
+
+def worker_report(worker_seconds: dict, worker_peaks: dict) -> dict:
+    """``describe()``'s figures of the workers: phase seconds summed over them, the largest peak
+    resident size of one (MB) and the sum of their peaks (MB, an upper bound of their joint peak)."""
+    return {"worker_seconds": {k: round(v, 4) for k, v in worker_seconds.items()},
+            "worker_peak_rss_mb": round(max(worker_peaks.values(), default=0) / 2**20, 1),
+            "workers_peak_rss_sum_mb": round(sum(worker_peaks.values()) / 2**20, 1)}
+
+
 class _Worker:
     """A Ray actor: one Taichi runtime (for its lifetime) and the context of the current plan,
     without a count grid."""
@@ -105,7 +142,7 @@ class _Worker:
         ctx.timer.seconds = {}
         shared, own = task.run(ctx)
         return (shared, own, ctx.warm_starts, ctx.solver_iterations, ctx.solver_residuals,
-                ctx.inspection.get(task.agent.id), ctx.timer.seconds)
+                ctx.inspection.get(task.agent.id), ctx.timer.seconds, (os.getpid(), peak_rss_bytes()))
 
 
 class RayEngine:
@@ -124,6 +161,7 @@ class RayEngine:
         self._started_ray = False
         self._plan = None  # weak reference to the context the workers are set up for
         self.worker_seconds: dict[str, float] = {}
+        self.worker_peaks: dict[int, int] = {}  # process id -> peak resident bytes
 
     def start(self, ctx=None) -> None:
         """Start (or join) Ray and the workers; with ``ctx``, set them up for its plan."""
@@ -181,7 +219,7 @@ class RayEngine:
             self.start()
         if self._plan is None or self._plan() is not ctx:
             self._setup(ctx)
-        jobs = [(t, {k: ctx.warm_starts[k] for k in t.warm_keys() if k in ctx.warm_starts}) for t in tasks]
+        jobs = _jobs(ctx, tasks)
         results = []
         with ctx.timer.phase("fields"):  # wall time of the whole map, candidates included
             try:
@@ -192,22 +230,11 @@ class RayEngine:
             except ray.exceptions.RayTaskError as exc:
                 cause = getattr(exc, "cause", None)  # a solver failure is reported as it is locally
                 raise (cause if isinstance(cause, Exception) else exc) from None
-        out = []
-        for t, (shared, own, warm, iterations, residuals, inspection, seconds) in zip(tasks, results):
-            ctx.warm_starts.update(warm)
-            ctx.solver_iterations.extend(iterations)
-            ctx.solver_residuals.extend(residuals)
-            if inspection is not None and ctx.inspect and t.agent.id not in ctx.inspection:
-                ctx.inspection[t.agent.id] = inspection
-            for k, v in seconds.items():
-                self.worker_seconds[k] = self.worker_seconds.get(k, 0.0) + v
-            out.append((shared, own))
-        self.worker_seconds["map_wall"] = self.worker_seconds.get("map_wall", 0.0) + time.perf_counter() - t0
-        return out
+        return _absorb(ctx, tasks, results, self.worker_seconds, time.perf_counter() - t0, self.worker_peaks)
 
     def describe(self) -> dict:
         return {"name": self.name, "workers": len(self.actors), "threads_per_worker": self.threads,
-                "worker_seconds": {k: round(v, 4) for k, v in self.worker_seconds.items()}}
+                **worker_report(self.worker_seconds, self.worker_peaks)}
 
     def close(self) -> None:
         import ray
@@ -242,10 +269,14 @@ def _reachable_or_fail(address: str | None, seconds: float = 5.0) -> None:
 
 def engine_for(name: str, address: str | None = None, workers: int | None = None, threads_per_worker: int = 1,
                num_cpus: int | None = None):
-    """``Local()`` or ``RayEngine(...)``; ValueError for another name, ImportError without Ray,
-    InputError for an address that does not answer."""
+    """``Local()``, ``ProcessEngine(workers, threads_per_worker)`` or ``RayEngine(...)``; ValueError
+    for another name, ImportError without Ray, InputError for an address that does not answer."""
     if name == "local":
         return Local()
+    if name == "processes":
+        from .process_engine import ProcessEngine
+
+        return ProcessEngine(workers, threads_per_worker)
     if name != "ray":
         raise ValueError(f"engine {name!r}: expected one of {', '.join(ENGINES)}")
     from importlib.util import find_spec

@@ -136,8 +136,9 @@ def np_real():
 
 
 def sync() -> None:
-    """Wait for queued kernels (needed before timing on GPU)."""
-    ti.sync()
+    """Wait for queued kernels (needed before timing on GPU); nothing to wait for before ``init``."""
+    if _info is not None:
+        ti.sync()
 
 
 class Timer:
@@ -154,7 +155,7 @@ class Timer:
                 self_inner.t0 = time.perf_counter()
 
             def __exit__(self_inner, *exc):
-                ti.sync()
+                sync()
                 timer.seconds[name] = timer.seconds.get(name, 0.0) + time.perf_counter() - self_inner.t0
 
         return _Phase()

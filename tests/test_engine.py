@@ -1,59 +1,52 @@
-"""Engines change where families are computed, not the plan: Ray workers (a local instance of 2
-CPUs, each worker its own Taichi runtime) against this process, on a 3D scenario with obstacles."""
+"""Engines change where families are computed, not the plan: worker processes (``processes``, 2
+workers) and Ray (a local instance of 2 CPUs), each worker its own Taichi runtime of one thread,
+against this process, on a 3D scenario with obstacles."""
 import json
 from dataclasses import replace
 
-import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from taichi_porous import cli, engine, scenario
+from taichi_porous import cli, engine
+from conftest import assert_same_plan
 from taichi_porous.cli import _planner_options, run_plan
 from taichi_porous.planning import decentralized, sequential
 
-ray = pytest.importorskip("ray")
 
-
-@pytest.fixture(scope="module")
-def ray_engine():
-    e = engine.engine_for("ray", num_cpus=2)
+@pytest.fixture(scope="module", params=["processes", "ray"])
+def remote(request):
+    if request.param == "ray":
+        pytest.importorskip("ray")
+        e = engine.engine_for("ray", num_cpus=2)
+    else:
+        e = engine.engine_for("processes", workers=2)
     yield e
     e.close()
 
 
-@pytest.fixture(scope="module")
-def city(scenarios_dir):
-    return scenario.load(scenarios_dir / "city3d.toml")
-
-
-def _same_plan(a, b):
-    assert a.status == b.status and a.failures == b.failures
-    for pa, pb in zip(a.agents, b.agents):
-        assert pa.id == pb.id and pa.arrived_at == pb.arrived_at
-        assert np.array_equal(np.isnan(pa.positions), np.isnan(pb.positions))
-        np.testing.assert_allclose(pa.positions, pb.positions, atol=1e-6, equal_nan=True)
-
-
 @pytest.mark.parametrize("round_update", ["sequential", "simultaneous"])
-def test_ray_engine_gives_the_local_plan_decentralized(ray_engine, city, round_update):
+def test_an_engine_gives_the_local_plan_decentralized(remote, city3d, round_update):
     options = replace(_planner_options(32, None, 0.1), round_update=round_update)
-    local = decentralized.plan(city, options)
-    remote = decentralized.plan(city, options, engine=ray_engine)
-    _same_plan(local.plan, remote.plan)
+    local = decentralized.plan(city3d, options)
+    far = decentralized.plan(city3d, options, engine=remote)
+    assert_same_plan(local.plan, far.plan)
     # every solve ran on a worker or here, and the same number of them
-    assert remote.plan.metrics["solver"]["solves"] == local.plan.metrics["solver"]["solves"]
-    assert ray_engine.describe()["workers"] == 2
+    assert far.plan.metrics["solver"]["solves"] == local.plan.metrics["solver"]["solves"]
+    assert remote.describe()["workers"] == 2
 
 
-def test_ray_engine_gives_the_local_plan_sequential_and_reports_itself(ray_engine, city):
+def test_an_engine_gives_the_local_plan_sequential_and_reports_itself(remote, city3d):
     options = _planner_options(32, None, 0.1)
-    _same_plan(sequential.plan(city, options).plan, sequential.plan(city, options, engine=ray_engine).plan)
-    plan, report, _ = run_plan(city, "decentralized", options, engine=ray_engine)
+    assert_same_plan(sequential.plan(city3d, options).plan, sequential.plan(city3d, options, engine=remote).plan)
+    plan, report, _ = run_plan(city3d, "decentralized", options, engine=remote)
     assert report.ok and plan.status == "solved"
-    assert plan.metrics["engine"]["name"] == "ray" and plan.metrics["engine"]["worker_seconds"]["fields"] > 0
+    metrics = plan.metrics["engine"]
+    assert metrics["name"] == remote.name and metrics["threads_per_worker"] == 1
+    assert metrics["worker_seconds"]["fields"] > 0
+    assert 0 < metrics["worker_peak_rss_mb"] < 4096  # each worker reports its own peak
 
 
-def test_simultaneous_round_fields_do_not_depend_on_the_order_within_a_round(city):
+def test_simultaneous_round_fields_do_not_depend_on_the_order_within_a_round(city3d):
     # Jacobi: each field of round r sees round r-1's sets only, so the families an engine may run in
     # parallel are the same whatever order they are computed in; the agent order (priority) stays
     options = replace(_planner_options(32, None, 0.1), round_update="simultaneous", rounds=2)
@@ -62,7 +55,7 @@ def test_simultaneous_round_fields_do_not_depend_on_the_order_within_a_round(cit
         def families(self, ctx, tasks, progress=None):
             return super().families(ctx, tasks[::-1], progress)[::-1]
 
-    _same_plan(decentralized.plan(city, options).plan, decentralized.plan(city, options, engine=Reversed()).plan)
+    assert_same_plan(decentralized.plan(city3d, options).plan, decentralized.plan(city3d, options, engine=Reversed()).plan)
 
 
 def test_default_engine_leaves_the_milp_alone(scenarios_dir, tmp_path):
@@ -75,6 +68,7 @@ def test_default_engine_leaves_the_milp_alone(scenarios_dir, tmp_path):
 
 
 def test_engine_options_are_checked_before_planning(scenarios_dir, tmp_path):
+    pytest.importorskip("ray")
     path = str(scenarios_dir / "paper-fig6.toml")
     out = str(tmp_path / "p.json")
     for args, key in ((["--engine", "ray", "--method", "milp"], "--engine"), (["--workers", "2"], "--workers"),

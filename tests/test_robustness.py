@@ -119,15 +119,17 @@ def previous_plan(tmp_path_factory):
     return path.read_bytes()
 
 
-def _start_and_wait(tmp_path, previous: bytes, ready: str):
-    """Start a slow plan over a previous plan file; return (proc, out path, scenario, stderr lines)
-    once a progress line starting with ``ready`` is on stderr (planning is under way)."""
+def _start_and_wait(tmp_path, previous: bytes, ready: str, extra=(), session=False):
+    """Start a slow plan (``extra`` arguments; ``session``: in a process group of its own, as a
+    terminal's foreground job) over a previous plan file; return (proc, out path, scenario, stderr
+    lines) once a progress line starting with ``ready`` is on stderr (planning is under way)."""
     src = write_scenario(tmp_path, SLOW)
     out = tmp_path / "plan.json"
     out.write_bytes(previous)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([*PLAN, str(src), "--update-interval", "2", "--out", str(out)], cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen([*PLAN, str(src), "--update-interval", "2", "--out", str(out), *extra], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=session)
     seen = []
     deadline = time.monotonic() + 120
     for line in proc.stderr:
@@ -163,6 +165,39 @@ def test_sigint_keeps_previous_plan_one_line_exit_130(tmp_path, previous_plan):
     _intact(out, previous_plan, scn)
     assert out.read_bytes() == previous_plan  # interrupted before the end: nothing new was written
     assert temporaries(out) == []
+
+
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_ctrl_c_with_worker_processes_stops_them_all(tmp_path, previous_plan):
+    """Ctrl-C at a terminal signals the foreground group, here the driver alone (each worker has a
+    session of its own): the driver stops its workers. Exit 130, one line, the previous file kept,
+    and no worker left."""
+    proc, out, scn, seen = _start_and_wait(tmp_path, previous_plan, "epoch 1/",
+                                           ("--engine", "processes", "--workers", "2"), session=True)
+    workers = _children(proc.pid)
+    assert len(workers) == 2
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-2000:]
+    errors = error_lines(stderr)
+    assert len(errors) == 1 and "interrupt" in errors[0] and "Traceback" not in stderr, stderr[-2000:]
+    assert out.read_bytes() == previous_plan and temporaries(out) == []
+    for pid in workers:  # the driver waited for them (so none is even a zombie)
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
 
 
 class _InterruptedLookup:

@@ -41,7 +41,8 @@ def city_for(agents: int, city: dict) -> tuple[dict, float | None]:
     return {**args, "departure_window": args["departure_window"] * agents / ref[0]}, slab or ref[1]
 
 
-def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, field_coarsen, out) -> None:
+def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, field_coarsen, round_update,
+         out) -> None:
     from .. import runtime, scenario
     from ..cli import _planner_options, _slab_count, run_plan
     from ..engine import engine_for
@@ -55,7 +56,7 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
         args, slab_seconds = city_for(agents, city)
         s = scenario.from_dict(random_city(agents, seed, **args))
         options = _planner_options(32, update_interval, 0.1, field_coarsen=field_coarsen,
-                                   slab_count=_slab_count(s, slab_seconds))
+                                   slab_count=_slab_count(s, slab_seconds), round_update=round_update)
         row["departure_window"] = args["departure_window"]
         if engine_name != "local":
             engine.start()  # Ray and its workers, timed apart from planning
@@ -86,12 +87,14 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
              "wall_seconds": walls[-1], "phases": phases,
              "solves": plan.metrics["solver"]["solves"], "steering": plan.metrics.get("steering"),
              "slabs": plan.metrics["slabs"], "slab_seconds": plan.metrics["slab_seconds"],
-             "peak_rss_mb": peak_rss_bytes() / 2**20,  # this process only (not Ray's workers)
+             "peak_rss_mb": peak_rss_bytes() / 2**20,  # this process only
+             # the engine's workers' peaks added up (an upper bound of their joint peak; 0 locally)
+             "workers_peak_rss_mb": plan.metrics.get("engine", {}).get("workers_peak_rss_sum_mb", 0.0),
              "failures": [f["reason"] for f in plan.failures][:3]})
 
 
 def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None, engines=("local",),
-        repeats: int = 1, field_coarsen: int = 1) -> dict:
+        repeats: int = 1, field_coarsen: int = 1, round_update: str = "sequential") -> dict:
     """One row per (N, engine), each in a fresh spawned process that plans ``repeats`` times and
     reports the last (with ``first_wall_seconds`` when repeats > 1); with two engines, the ratio of
     each N's wall time to the first engine's."""
@@ -101,7 +104,8 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
     for n in agents:
         for name in engines:
             q = ctx.Queue()
-            p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, name, repeats, field_coarsen, q))
+            p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, name, repeats, field_coarsen,
+                                               round_update, q))
             p.start()
             while True:  # a child that dies (killed, out of memory) must not leave us waiting
                 try:
@@ -115,7 +119,7 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
                         raise RuntimeError(f"bench process for {n} agents died (exit code {p.exitcode})") from None
             p.join()
     out = {"grid": list(city["cells"]), "size_m": list(city["size"]), "update_interval": update_interval,
-           "repeats": repeats, "field_coarsen": field_coarsen, "rows": rows}
+           "repeats": repeats, "field_coarsen": field_coarsen, "round_update": round_update, "rows": rows}
     base = [r for r in rows if r["engine"] == engines[0] and r["status"] != "error"]  # an error row times nothing
     if len(base) >= 2:
         x = np.log([r["agents"] for r in base])

@@ -180,6 +180,19 @@ class Occupancy:
             for l in range(self.grid.shape[2]):
                 out[i, j, l] /= ti.cast(k1 - k0, ti.f32)
 
+    def scratch_slab_boxes(self, first: int, last: int) -> np.ndarray:
+        """int32 (last - first, 6): per slab of [first, last), the inclusive box [i0, i1, j0, j1, l0,
+        l1] of the scratch's marks since the last clear; a slab without marks has i0 > i1."""
+        first, last = self._window(first, last)
+        out = np.empty((last - first, 6), np.int32)
+        self._read_slab_boxes(first, out)
+        return out
+
+    @ti.kernel
+    def _read_slab_boxes(self, first: ti.i32, out: ti.types.ndarray(dtype=ti.i32, ndim=2)):
+        for k, a in ti.ndrange(out.shape[0], 6):
+            out[k, a] = self.slab_box[first + k, a]
+
     def scratch_numpy(self) -> np.ndarray:
         """(K, nx, ny, nz) bool: the scratch."""
         return self.scratch.to_numpy().astype(bool)

@@ -53,6 +53,12 @@ def _others_risk(ctx, first_slab: int, last_slab: int, gain: float) -> np.ndarra
     return np.clip(gain * frac, 0.0, 1.0).astype(np.float32)
 
 
+def _boxes_meet(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two sets' per-slab boxes (S, 6) [i0, i1, j0, j1, l0, l1] (inclusive; empty: i0 > i1)
+    meet in some slab."""
+    return bool((np.maximum(a[:, 0::2], b[:, 0::2]) <= np.minimum(a[:, 1::2], b[:, 1::2])).all(axis=1).any())
+
+
 def _samples(ctx, choice, t0: float, t1: float) -> np.ndarray:
     """(T, 3) positions (m) of ``choice`` on the plan's time base over [t0, t1]; NaN once a UAV
     that leaves on arrival is gone (a sample later than its arrival)."""
@@ -110,8 +116,10 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     ``RayEngine``) computes the families, the planner does the rest in this process."""
     if options.yield_to not in ("priority", "all"):
         raise ValueError(f"yield_to must be 'priority' or 'all', not {options.yield_to!r}")
-    if options.round_update not in ("sequential", "simultaneous"):
-        raise ValueError(f"round_update must be 'sequential' or 'simultaneous', not {options.round_update!r}")
+    if options.round_update not in ("sequential", "simultaneous", "batched"):
+        raise ValueError(f"round_update must be 'sequential', 'simultaneous' or 'batched', not {options.round_update!r}")
+    if options.round_batch < 1:
+        raise ValueError(f"round_batch must be >= 1, not {options.round_batch}")
     engine = engine or Local()
     ctx = Context.build(scenario, options)
     by_priority = options.yield_to == "priority"
@@ -223,6 +231,50 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             clear = np.zeros((fam.size, ctx.slabs.count, fam.vertices.shape[1]), bool)
             return choose(ctx, a, states[a.id], fam, clear)[0] is not None
 
+        def steer_in_batches(r):
+            """One "batched" round: agent by agent as "sequential", except that a steered agent
+            waits in a batch (of at most round_batch) instead of being steered at once. An agent
+            whose set is apart from the sets of all those waiting (their slab boxes over the
+            steering window never meet) is tested, and joins, against the count as it stands; one
+            whose set meets a waiting one's first lets the batch go: the batch's fields, each
+            steered by the count with the batch's old sets in it, run together, and the sets are
+            replaced in agent order. With batches of one this is the sequential round. Which
+            agents share a batch is a function of shared information, so every agent forms the
+            same batches."""
+            batch = []  # (agent, slab boxes of its set, its risk field)
+
+            def flush():
+                if batch:
+                    tasks = [FamilyTask(a, states[a.id], risk) for a, _, risk in batch]
+                    new = engine.families(ctx, tasks, lambda aid: say(f"{head} {r + 1}: field {aid}"))
+                    with ctx.timer.phase("aggregation"):
+                        for (a, _, _), fam in zip(batch, new):
+                            take_out(a)
+                            keep(a, *fam)
+                            put_in(a)
+                    ctx.steering["batches"] = ctx.steering.get("batches", 0) + 1
+                    batch.clear()
+
+            for a in moving:
+                while True:
+                    with ctx.timer.phase("aggregation"):
+                        conflict = in_conflict(a)
+                        boxes = (ctx.occupancy.scratch_slab_boxes(risk_slabs.start, risk_slabs.stop)
+                                 if conflict or batch else None)
+                        wait = any(_boxes_meet(boxes, other) for _, other, _ in batch)
+                        if conflict and not wait:  # the others' sets as they stand: the count minus a's
+                            take_out(a, marked=True)
+                            batch.append((a, boxes, others_risk()))
+                            put_in(a)
+                        ctx.occupancy.clear_scratch()
+                    if not wait:
+                        break
+                    flush()  # a's set meets one waiting: the batch goes first, then a is tested again
+                ctx.steering["steered" if conflict else "kept"] += 1
+                if len(batch) >= options.round_batch:
+                    flush()
+            flush()
+
         moving = [a for a in active if not states[a.id].arrived]
         for r in range(1, max(1, options.rounds)):
             if options.round_update == "simultaneous":
@@ -250,6 +302,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         take_out(a)
                         keep(a, *new[a.id])
                         put_in(a)
+            elif options.round_update == "batched":
+                steer_in_batches(r)
             else:
                 for a in moving:
                     with ctx.timer.phase("aggregation"):

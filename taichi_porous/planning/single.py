@@ -31,8 +31,11 @@ class PlannerOptions:
     rounds: int = 3  # family rounds: from round 2 on, each field is steered by the others' current sets
     # "sequential": a round's fields see the sets already replaced in it (Gauss-Seidel, in agent
     # order); "simultaneous": every field of a round sees the previous round's (Jacobi: independent,
-    # so an engine runs them in parallel)
+    # so an engine runs them in parallel); "batched": sequential, except that consecutive steered
+    # agents whose sets are apart (no slab of the steering window where their boxes meet), at most
+    # round_batch of them, are steered together (block Gauss-Seidel: a batch runs in parallel)
     round_update: str = "sequential"
+    round_batch: int = 8
     risk_gain: float = 3.0
     risk_lookahead: float | None = None  # s of others' prediction sets that steer a field (default: 2 updates or a quarter of the horizon)
     inspect: bool = False  # collect fields, streamlines and prediction sets for the viewer
