@@ -3,7 +3,11 @@
 Guarantee: as every engine (``engine`` module), it changes where a family is computed, never what
 it is: a worker evaluates ``planning.single.shared_family`` on the task, and the results are taken
 in task order. Every worker runs Taichi on the same number of threads, so which worker computes a
-family does not change its floating-point sums: a plan does not depend on the scheduling.
+family does not change its floating-point sums: a plan does not depend on the scheduling. A call
+with one task (a sequential round's steered field) runs in the driver, as ``engine.Local`` with all
+of its threads: a worker would add the transfers (the risk field out, the family back) and use one
+thread for a task that has the machine to itself; whether a call has one task is a function of the
+plan, not of the scheduling.
 
 Workers are fresh interpreters (``python -m taichi_porous.process_engine``, never a fork of this
 process, which ran ``ti.init``; unlike multiprocessing's spawn they do not re-run the caller's
@@ -33,7 +37,7 @@ import weakref
 from collections import deque
 from multiprocessing.connection import Connection, wait
 
-from .engine import _absorb, _jobs, _Worker, worker_report
+from .engine import Local, _absorb, _jobs, _Worker, worker_report
 
 IN_FLIGHT = 2  # tasks per worker at a time
 STOP_SECONDS = 30.0  # a stopping worker writes its offline cache; then it is killed
@@ -176,7 +180,10 @@ class ProcessEngine:
         return what, tag, value
 
     def families(self, ctx, tasks: list, progress=None) -> list[tuple]:
-        """As ``engine.Local.families`` (``progress`` is called as each result arrives)."""
+        """As ``engine.Local.families`` (``progress`` is called as each result arrives); a lone
+        task runs in the driver (module docstring)."""
+        if len(tasks) == 1:
+            return Local().families(ctx, tasks, progress)
         t0 = time.perf_counter()
         self.start(ctx)
         jobs = _jobs(ctx, tasks)

@@ -31,9 +31,9 @@ separation continuous-time closest approach of every pair, per time interval    
 clearance  signed distance from every path segment to the true obstacle geometry       >= clearance - 1e-9 m
 domain     distance outside the domain bounds (segments are convex: endpoints suffice) <= 1e-9 m
 speed_max  |dp| / dt of every segment in the presence window                           <= v_max (1 + 1e-6)
-speed_min  the same, for segments wholly inside [start_time, arrived_at), except the   >= v_min sinc(omega_max dt/2)
-           segment that contains an off-grid start_time or the arrival (the chord of a   (1 - 1e-6)
-           turn flown at v_min is shorter than its arc)
+speed_min  the same, for segments wholly inside [start_time, arrived_at), except the   >= v_min (1 - 1e-6)
+           segment that contains an off-grid start_time or the arrival (motion is
+           linear: a chord is flown at its own speed, even across a turn)
 turn_rate  angle between consecutive non-zero displacements / time between their       <= omega_max (1 + 1e-6)
            midpoints (= time_step for adjacent segments)                                + rounding allowance
 climb      |dz| / dt, 3D agents with climb_max                                         <= climb_max (1 + 1e-6)
@@ -464,10 +464,9 @@ def _check_rates(scn: Scenario, m: _Motion) -> list[Check]:
     ci, ck = np.nonzero(cruise)
     wc = lambda j: f"{m.agents[ci[j]].id} at t=[{t[ck[j]]:.6g}, {t[ck[j] + 1]:.6g}] s"
     sp = speed[ci, ck]
-    # a UAV at speed >= v_min turning at <= omega_max covers a chord of at least v_min dt sinc(omega_max dt / 2)
-    # (project its velocity on the mid-interval heading, at most omega_max |t - t_mid| away); capped at pi / 2
-    half_turn = np.minimum(np.array([a.omega_max for a in m.agents])[ci] * dt[ck] / 2.0, np.pi / 2)
-    floor = v_min[ci] * np.sinc(half_turn / np.pi)
+    # the plan's motion is linear between samples: a chord is flown at |dp| / dt, so that is the
+    # speed v_min bounds (a UAV flying arcs at v_min would cover chords up to sinc(omega_max dt / 2) shorter)
+    floor = v_min[ci]
     checks.append(_judge("speed_min", sp, floor, upper=False, ok=sp >= floor * (1 - RATE_RTOL), where=wc))
 
     # turn rate: consecutive non-zero displacements of the same agent (agent-major order)

@@ -31,6 +31,27 @@ def test_a_worker_that_dies_is_one_clear_error_and_the_engine_starts_again(city3
         e.close()
 
 
+def test_a_lone_task_runs_in_the_driver_with_the_local_result(city3d):
+    """A call with one task (a sequential round's steered field) gains nothing from a worker: it
+    runs in the driver, starts no worker and gives what ``Local`` gives."""
+    import numpy as np
+
+    from taichi_porous.engine import FamilyTask, Local
+    from taichi_porous.planning.single import AgentState, Context
+
+    options = _planner_options(32, None, 0.1)
+    a = city3d.agents[0]
+    tasks = lambda: [FamilyTask(a, AgentState(np.asarray(a.start, float), 0.0))]
+    e = ProcessEngine(workers=1)
+    try:
+        (shared, own), = e.families(Context.build(city3d, options), tasks())
+        assert e._procs == []
+    finally:
+        e.close()
+    (shared_local, _), = Local().families(Context.build(city3d, options), tasks())
+    assert shared.size > 0 and np.array_equal(shared.vertices, shared_local.vertices)
+
+
 def test_solver_errors_cross_processes_with_their_history():
     err = pickle.loads(pickle.dumps(SolverError("mg diverged", [1.0, 2.0e4])))
     assert isinstance(err, SolverError) and str(err) == "mg diverged" and err.residual_history == [1.0, 2.0e4]

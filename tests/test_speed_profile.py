@@ -250,3 +250,34 @@ def test_rejects_bad_input():
         speed_profiles(*good[:4], np.array([2], np.int32), 0.0, 1.0, True)
     with pytest.raises(ValueError):
         speed_profiles(*good, 2.0, 1.0, True)
+
+
+@settings(max_examples=60, deadline=None)
+@given(v_min=st.floats(0.2, 10.0), spread=st.floats(1.05, 3.0), omega=st.floats(0.1, 2.0),
+       dt=st.floats(0.05, 1.0), seg_fraction=st.floats(0.02, 0.5), bend=st.floats(0.3, 1.0),
+       phase=st.floats(0.0, 1.0))
+def test_chords_of_a_path_flown_at_the_chord_speed_floor_are_at_least_v_min(v_min, spread, omega, dt, seg_fraction,
+                                                                            bend, phase):
+    """The plan's motion is linear between samples: a polyline as curved as the families allow
+    (every vertex turning by curvature omega_max / v_max x its segment, here ``bend`` of that),
+    flown at ``single.chord_speed_floor`` and sampled every ``dt`` from any phase, has no chord
+    shorter than v_min dt."""
+    from types import SimpleNamespace
+
+    from taichi_porous.planning.single import chord_speed_floor
+
+    v_max = spread * v_min
+    agent = SimpleNamespace(v_min=v_min, v_max=v_max, omega_max=omega)
+    seg = seg_fraction * v_min * dt
+    v = chord_speed_floor(agent, dt, seg)
+    assert v_min <= v <= v_max
+    if v >= v_max:
+        return  # no speed keeps these chords at v_min: the floor says so by giving v_max
+    n = int(np.ceil((20 * v * dt) / seg)) + 2
+    heading = np.cumsum(np.full(n - 1, bend * omega / v_max * seg))  # a full-rate circle, at vertices
+    pts = np.concatenate([[[0.0, 0.0]], np.cumsum(seg * np.stack([np.cos(heading), np.sin(heading)], 1), 0)])
+    s = (phase + np.arange(16)) * v * dt  # arc lengths of the samples
+    k = np.minimum((s // seg).astype(int), n - 2)
+    p = pts[k] + (s - k * seg)[:, None] / seg * (pts[k + 1] - pts[k])
+    chords = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert chords.min() >= v_min * dt * (1 - 1e-9)

@@ -177,19 +177,21 @@ def test_planted_defect_fails_only_its_check(defect, check):
     assert "red" in rep.check(check).detail
 
 
-@pytest.mark.parametrize("speed_factor, passes", [(1.0, True), (0.999, False)])
-def test_speed_min_allows_exactly_the_chord_of_a_turn_at_v_min(speed_factor, passes):
+@pytest.mark.parametrize("scale, passes", [(1.0, False), (1.0 / np.sinc(0.05 / np.pi), True)])
+def test_speed_min_holds_each_chord_to_v_min_also_in_a_turn(scale, passes):
     """A full-rate turn (omega_max = 1 rad/s) on a circle of radius v_min / omega_max: flown at v_min
-    its sampled chords are v_min dt sinc(omega dt / 2) long (4e-4 short of the arc) and pass; the same
-    circle flown 0.1 % slower (lower turn rate, legal) falls below that floor and fails speed_min only."""
-    v, r = 0.5, 0.5  # omega_max = v / r = 1 rad/s, the scenario default
+    its sampled chords are v_min dt sinc(omega dt / 2) long (4e-4 short of the arc), and motion
+    between samples is linear, so it flies them below v_min and fails speed_min only; the turn at
+    the same rate on a circle wider by 1 / sinc(omega dt / 2), so flown that much faster (its
+    chords at v_min exactly), passes."""
+    v, omega = 0.5, 1.0  # the scenario defaults' v_min and omega_max
+    r = scale * v / omega
     a = {"id": "arc", "start": [0.0, -r, 0.0], "goal": [0.0, r, 0.0]}
     scn = make_scenario([a], obstacles=[])
     t = time_base(10.0, 0.1)
-    w = speed_factor * v / r
-    theta = np.minimum(w * t, np.pi) - np.pi / 2  # half a circle, counter-clockwise from the bottom
+    theta = np.minimum(omega * t, np.pi) - np.pi / 2  # half a circle, counter-clockwise from the bottom
     pos = np.stack([r * np.cos(theta), r * np.sin(theta), np.zeros_like(t)], axis=1)
-    k = int(np.searchsorted(w * t, np.pi - 1e-12))
+    k = int(np.searchsorted(omega * t, np.pi - 1e-12))
     pos[k:] = a["goal"]
     rep = V.verify(scn, plan_doc(t, {"arc": (pos, float(t[k]))}))
     assert failing(rep) == (set() if passes else {"speed_min"}), V.format_report(rep)

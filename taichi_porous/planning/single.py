@@ -251,9 +251,10 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
         slab_shown = np.concatenate([[k1], slab_shown[2:]])
     p = fam.vertices.shape[1]
     lo_stretch, hi_stretch = fam.stretch()
+    v_floor = chord_speed_floor(agent, ctx.scenario.time_step, float(fam.arc_step.max()) * hi_stretch)
     with ctx.timer.phase("speed_profiles"):
         prof = sp.speed_profiles(forbidden, np.full(fam.size, p, np.int32), fam.arc_step.astype(np.float32),
-                                 times, slab_of_step, agent.v_min / lo_stretch, agent.v_max / hi_stretch,
+                                 times, slab_of_step, v_floor / lo_stretch, agent.v_max / hi_stretch,
                                  hold=ctx.scenario.after_arrival == "hold")
         best = sp.best(prof, fam.length)
     if best < 0:
@@ -268,6 +269,29 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
         return None, f"own prediction set covered by the others' at t={t:.2f}s (slab {int(slab_shown[min(step, len(slab_shown) - 1)])})"
     return Choice(fam.vertices[best], float(fam.arc_step[best]), float(fam.length[best]), times,
                   prof.node_index[best], float(prof.arrival_time[best])), None
+
+
+def chord_speed_floor(agent: Agent, time_step: float, segment: float) -> float:
+    """Least path speed (m/s) at which every sampled chord (``time_step`` s apart) of a candidate is
+    flown at ``agent.v_min`` at least: the plan's motion is linear between samples, and a chord
+    across a bend is shorter than its arc. A path of curvature <= kappa = omega_max / v_max (the
+    families' limit) turns by at most Theta = kappa (ds + segment) over an arc ds between two
+    samples (its turns are at its vertices, ``segment`` m apart, at most ds / segment + 1 of them
+    inside the arc, each of at most kappa x segment), and a chord of total turning
+    Theta is at least ds cos(Theta / 2) long; so the floor is the fixed point of
+    v = v_min / cos(Theta(v dt) / 2), at most v_max (a time step too long for any speed to keep
+    the chords at v_min leaves v_max). The prediction sets keep v_min: a set for a wider speed
+    range holds every trajectory of the narrower one."""
+    if agent.v_min <= 0.0:
+        return 0.0
+    kappa = agent.omega_max / agent.v_max
+    v = agent.v_min
+    for _ in range(8):  # the map is a contraction for any turn the families allow
+        half = 0.5 * kappa * (v * time_step + segment)
+        if half >= 0.5 * np.pi:
+            return agent.v_max
+        v = min(agent.v_min / np.cos(half), agent.v_max)
+    return float(min(v * (1.0 + 1e-9), agent.v_max))
 
 
 def why_no_candidates(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> str:
