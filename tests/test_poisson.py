@@ -153,7 +153,7 @@ def test_flat_cells_converge_and_agree_with_spsolve(ratio):
 def test_fused_small_levels_match_launches_per_level(planar):
     """The one-launch cycle of the small levels (W visits included), and of the whole hierarchy,
     does what the launches per level do: the same iterations and the same solution up to float32
-    rounding."""
+    rounding; so do whole MGPCG iterations in one launch."""
     grid, kappa, dirichlet = ref.obstacle_problem(96 if planar else 40, planar=planar)
     solver = poisson.solver_for(grid)
     mg = poisson._workspace(grid.ndim, solver.cells).mg
@@ -172,6 +172,17 @@ def test_fused_small_levels_match_launches_per_level(planar):
     for f in fused:
         assert f.iterations == per_level.iterations
         assert np.abs(f.u - per_level.u).max() <= 1e-6
+    # whole MGPCG iterations in one launch (the default here) against a launch per vector step
+    # around the same one-launch cycle: the same operations, their sums in another order
+    solver.mg_serial_pcg = False
+    try:
+        stepped = solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-8)
+    finally:
+        solver.mg_serial_pcg = True
+    serial = results[0]
+    assert serial.iterations == stepped.iterations
+    np.testing.assert_allclose(serial.residual_history, stepped.residual_history, rtol=1e-5, atol=1e-14)
+    assert np.abs(serial.u - stepped.u).max() <= 1e-10
 
 
 def test_one_thread_per_cell_loops(monkeypatch):

@@ -434,47 +434,53 @@ class Hierarchy:
                 for_cells(g, 0, self.dim, self._relax, None, None, w)
             for_cells(g, 1, self.dim, self._relax, None, None, w)
 
+    @ti.func
+    def small_cycle_body(self, top, from_zero, nu, gamma, w_min_cells, sweeps, omega, red_only: ti.template()):
+        """``cycle(top, from_zero)`` on the calling thread (inside a serialized loop): the same
+        operations in the same order as ``cycle``'s launches, its recursion unrolled with a visit
+        counter per level."""
+        w = ti.cast(omega, self.real)
+        bottom = self.n_levels[None] - 1
+        l = top
+        entering = True  # False: back at l from one visit of l + 1
+        fz = from_zero != 0
+        while True:
+            if l == bottom:
+                self._coarse_body(bottom, sweeps)
+                l -= 1
+                entering = False
+            elif entering:
+                g = self.geoms[l]
+                self._pre_smooth(g, nu, w, fz)
+                for_cells(self.geoms[l + 1], -1, self.dim, self._restrict_cell, red_only, None, g)
+                self.visits[l] = 0
+                l += 1
+                fz = True
+            else:
+                self.visits[l] += 1
+                again = l + 2 <= bottom and self.geoms[l + 1][1] * self.geoms[l + 1][2] * \
+                    self.geoms[l + 1][3] >= w_min_cells
+                if again and self.visits[l] < gamma:
+                    l += 1  # the next visit improves the e already there
+                    entering = True
+                    fz = False
+                else:
+                    g = self.geoms[l]
+                    for_cells(g, -1, self.dim, self._prolong_cell, None, None, self.geoms[l + 1])
+                    for s in range(nu):
+                        for_cells(g, 1, self.dim, self._relax, None, None, w)
+                        for_cells(g, 0, self.dim, self._relax, None, None, w)
+                    if l == top:
+                        break
+                    l -= 1
+
     @ti.kernel
     def _small_cycle(self, top: ti.i32, from_zero: ti.i32, nu: ti.i32, gamma: ti.i32, w_min_cells: ti.i32,
                      sweeps: ti.i32, omega: ti.f64, red_only: ti.template()):
-        """``cycle(top, from_zero)`` in one launch on one thread: the same operations in the same
-        order as ``cycle``'s launches, its recursion unrolled with a visit counter per level."""
+        """``cycle(top, from_zero)`` in one launch on one thread (``small_cycle_body``)."""
         ti.loop_config(serialize=True)
         for _ in range(1):
-            w = ti.cast(omega, self.real)
-            bottom = self.n_levels[None] - 1
-            l = top
-            entering = True  # False: back at l from one visit of l + 1
-            fz = from_zero != 0
-            while True:
-                if l == bottom:
-                    self._coarse_body(bottom, sweeps)
-                    l -= 1
-                    entering = False
-                elif entering:
-                    g = self.geoms[l]
-                    self._pre_smooth(g, nu, w, fz)
-                    for_cells(self.geoms[l + 1], -1, self.dim, self._restrict_cell, red_only, None, g)
-                    self.visits[l] = 0
-                    l += 1
-                    fz = True
-                else:
-                    self.visits[l] += 1
-                    again = l + 2 <= bottom and self.geoms[l + 1][1] * self.geoms[l + 1][2] * \
-                        self.geoms[l + 1][3] >= w_min_cells
-                    if again and self.visits[l] < gamma:
-                        l += 1  # the next visit improves the e already there
-                        entering = True
-                        fz = False
-                    else:
-                        g = self.geoms[l]
-                        for_cells(g, -1, self.dim, self._prolong_cell, None, None, self.geoms[l + 1])
-                        for s in range(nu):
-                            for_cells(g, 1, self.dim, self._relax, None, None, w)
-                            for_cells(g, 0, self.dim, self._relax, None, None, w)
-                        if l == top:
-                            break
-                        l -= 1
+            self.small_cycle_body(top, from_zero, nu, gamma, w_min_cells, sweeps, omega, red_only)
 
     # -- host ---------------------------------------------------------------------------------
 
@@ -483,6 +489,17 @@ class Hierarchy:
         for fine in range(len(self.levels) - 1):
             self._coarsen(fine)
 
+    def fused(self, level: int = 0) -> bool:
+        """Whether ``cycle(level)`` runs as one single-threaded launch (``small_cycle_body``)."""
+        lv = self.levels
+        return level < len(lv) - 1 and (lv[level].cells < self.fuse_max_cells
+                                        or (level == 0 and lv[0].cells <= self.fuse_whole_max_cells))
+
+    def cycle_args(self) -> tuple:
+        """(nu, gamma, w_min_cells, coarse_sweeps, omega, red_only): the arguments of
+        ``small_cycle_body`` after (top, from_zero)."""
+        return self.nu, self.gamma, self.w_min_cells, self.coarse_sweeps, self.omega, self.nu > 0 and self.omega == 1.0
+
     def cycle(self, level: int = 0, from_zero: bool = True) -> None:
         """e(level) <- one cycle's approximation of A^-1 r(level), starting from e = 0 or, when
         ``from_zero`` is False, improving the e already there."""
@@ -490,10 +507,9 @@ class Hierarchy:
         if level == len(lv) - 1:
             self._coarse_solve(len(lv) - 1, self.coarse_sweeps)
             return
-        if lv[level].cells < self.fuse_max_cells or (level == 0 and lv[0].cells <= self.fuse_whole_max_cells):
+        if self.fused(level):
             # this level and all below in one launch: their work is less than the launches' cost
-            self._small_cycle(level, int(from_zero), self.nu, self.gamma, self.w_min_cells, self.coarse_sweeps,
-                              self.omega, self.nu > 0 and self.omega == 1.0)
+            self._small_cycle(level, int(from_zero), *self.cycle_args())
             return
         for s in range(self.nu):
             self.sweep(level, "rb", first=(from_zero and s == 0))

@@ -39,6 +39,7 @@ from .permeability import harmonic
 METHODS = ("mgpcg", "mg", "sor", "jacobi")
 DIVERGED = 1e4  # a relative residual this many times above max(initial, 1) counts as divergence
 JACOBI_BATCH = 8  # Jacobi iterations per kernel launch (even)
+PCG_STEPS = 128  # MGPCG iterations per launch of the single-threaded solve (_Workspace._pcg_serial)
 MIN_CAPACITY = 1 << 18  # padded cells of a first workspace
 
 
@@ -72,7 +73,12 @@ class _Workspace:
         self.x, self.p, self.res, self.q, self.b = (ti.field(ti.f64) for _ in range(5))
         for f in (self.x, self.p, self.res, self.q, self.b):
             builder.dense(ti.i, capacity).place(f)
+        # the single-threaded MGPCG's relative residuals and its (r.z, p.Ap, breakdown) between launches
+        self.pcg_history, self.pcg_state = ti.field(ti.f64), ti.field(ti.f64)
+        builder.dense(ti.i, PCG_STEPS).place(self.pcg_history)
+        builder.dense(ti.i, 3).place(self.pcg_state)
         self._tree = builder.finalize()
+        self.serial_pcg = True  # PoissonSolver.mg_serial_pcg of the problem loaded
 
     def destroy(self) -> None:
         """Free the fields (the workspace is unusable afterwards)."""
@@ -258,6 +264,44 @@ class _Workspace:
     def _direction(self, beta: ti.f64):
         for_cells(self.mg.geoms[0], -1, self.dim, self._direction_cell, None, None, beta)
 
+    @ti.kernel
+    def _pcg_serial(self, fresh: ti.i32, bnorm: ti.f64, tol: ti.f64, limit: ti.f64, steps: ti.i32, nu: ti.i32,
+                    gamma: ti.i32, w_min_cells: ti.i32, sweeps: ti.i32, omega: ti.f64, red_only: ti.template()) -> ti.i32:
+        """Up to ``steps`` MGPCG iterations on one thread, in one launch: ``run_mgpcg``'s host loop
+        (the same cell bodies in the same order; its sums serial, so the same whatever the thread
+        count). ``fresh``: the first iteration of a solve (no previous direction); stops after an
+        iteration whose relative residual is <= tol or not <= limit (divergence or NaN: the host
+        raises) or on breakdown (pcg_state[2] = 1). Returns the iterations done; their relative
+        residuals are in pcg_history, r.z and p.Ap in pcg_state."""
+        done = 0
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            g = self.mg.geoms[0]
+            rz = self.pcg_state[0]
+            first = fresh
+            self.pcg_state[2] = 0.0
+            while done < steps:
+                self.mg.small_cycle_body(0, 1, nu, gamma, w_min_cells, sweeps, omega, red_only)
+                rz_new = sum_cells(g, self.dim, self._dot_cell, None, None, 0)
+                beta = ti.f64(0.0)
+                if first == 0:
+                    beta = rz_new / rz
+                for_cells(g, -1, self.dim, self._direction_cell, None, None, beta)
+                rz = rz_new
+                first = 0
+                pq = sum_cells(g, self.dim, self._matvec_cell, None, None, 0)
+                self.pcg_state[1] = pq
+                if not (pq > 0 and rz > 0):
+                    self.pcg_state[2] = 1.0
+                    break
+                rel = ti.sqrt(sum_cells(g, self.dim, self._cg_update_cell, None, None, rz / pq)) / bnorm
+                self.pcg_history[done] = rel
+                done += 1
+                if rel <= tol or not (rel <= limit):
+                    break
+            self.pcg_state[0] = rz
+        return done
+
     # -- solvers (host loops over iterations) -------------------------------------------------
 
     def _record(self, history: list, rel: float, method: str) -> None:
@@ -304,7 +348,22 @@ class _Workspace:
     def run_mgpcg(self, bnorm, tol, max_iter, history):
         self.mg.setup()
         self._record(history, self._relres(bnorm, self.res, True), "mgpcg")
-        if history[-1] > tol and max_iter > 0:
+        if history[-1] > tol and max_iter > 0 and self.serial_pcg and self.mg.fused(0):
+            # the whole cycle is one single-threaded launch anyway: so is the whole iteration (its
+            # four vector launches and their syncs cost about what the cycle does, 64 x 64 x 16)
+            limit, fresh = DIVERGED * max(history[0], 1.0), 1
+            while True:
+                done = self._pcg_serial(fresh, bnorm, tol, limit, min(PCG_STEPS, max_iter + 1 - len(history)),
+                                        *self.mg.cycle_args())
+                for rel in self.pcg_history.to_numpy()[:done]:
+                    self._record(history, float(rel), "mgpcg")
+                rz, pq, broke = self.pcg_state.to_numpy()
+                if broke:
+                    raise SolverError(f"mgpcg breakdown: p.Ap = {pq:.3e}, r.z = {rz:.3e}", history)
+                if history[-1] <= tol or len(history) > max_iter:
+                    break
+                fresh = 0
+        elif history[-1] > tol and max_iter > 0:
             self.mg.cycle()
             rz = self._dot()
             self._direction(0.0)
@@ -346,7 +405,9 @@ class PoissonSolver:
     ``sor_omega`` (None: ``_Workspace.sor_omega_estimate``), and for multigrid ``mg_nu`` (smoothing
     sweeps before and after each coarse correction, 2), ``mg_gamma`` (1: V-cycle, 2: W-cycle, the
     default; coarse levels under ``mg_w_min_cells`` = 1024 cells are visited once), ``mg_omega``
-    (smoother relaxation, 1) and ``coarse_sweeps`` (40).
+    (smoother relaxation, 1), ``coarse_sweeps`` (40) and ``mg_serial_pcg`` (True: where the whole
+    cycle runs as one single-threaded launch, on CPU up to 65536 cells, MGPCG runs whole
+    iterations in one launch too, ``_Workspace._pcg_serial``; False: a launch per vector step).
     """
 
     def __init__(self, grid: Grid) -> None:
@@ -363,6 +424,7 @@ class PoissonSolver:
         self.sor_omega = None
         self.mg_nu, self.mg_gamma, self.mg_omega, self.coarse_sweeps = 2, 2, 1.0, 40
         self.mg_w_min_cells = 1024
+        self.mg_serial_pcg = True
 
     def solve(self, kappa: np.ndarray, dirichlet: np.ndarray, method: str = "mgpcg", tol: float = 1e-6,
               max_iter: int | None = None, x0: np.ndarray | None = None) -> SolveResult:
@@ -449,6 +511,7 @@ class PoissonSolver:
         mg = ws.mg
         mg.nu, mg.gamma, mg.omega = self.mg_nu, self.mg_gamma, self.mg_omega
         mg.coarse_sweeps, mg.w_min_cells = self.coarse_sweeps, self.mg_w_min_cells
+        ws.serial_pcg = self.mg_serial_pcg
         return ws, math.sqrt(ws.load(kappa64, fixed.astype(np.int8), start, self._weights))
 
     def products(self, kappa: np.ndarray, dirichlet: np.ndarray, x: np.ndarray, vectors: np.ndarray):
