@@ -222,7 +222,8 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
             occ.clear_scratch()
     _, own = shared_family(ctx, me, state[me.id])
     with ctx.timer.phase("prediction_sets"):
-        forbidden = forbidden_for(ctx, own)  # the scratch is empty and the agent is not in the count
+        # the scratch is empty and the agent is not in the count
+        forbidden = forbidden_for(ctx, own, agent=me, state=state[me.id])
     if options.update_interval:  # hard only over the commit window, as the planner does
         commit_end = ctx.slabs.index(min(options.update_interval, scenario.horizon) - 1e-9) + 1
         forbidden[:, commit_end:] = False

@@ -184,6 +184,11 @@ def test_forbidden_excludes_own_marks(planar):
         # Its own marks are on its own vertices wherever a window is active: own=False sees them.
         blind = occ.forbidden(verts, count, own=False)
         assert (blind >= got).all() and blind.sum() > got.sum()
+        # a slab window reads those slabs exactly and leaves the others False
+        first, end = i, K - 1
+        part = occ.forbidden(verts, count, own=True, slabs=(first, end))
+        np.testing.assert_array_equal(part[:, first:end], expected[:, first:end])
+        assert not part[:, :first].any() and not part[:, end:].any()
 
 
 def test_memory_and_overflow_guard():

@@ -201,18 +201,22 @@ class Occupancy:
         """(K, nx, ny, nz) int32: agents marking each cell in each slab."""
         return self.count.to_numpy().astype(np.int32)
 
-    def forbidden(self, vertices, count, own: bool) -> np.ndarray:
+    def forbidden(self, vertices, count, own: bool, slabs: tuple[int, int] | None = None) -> np.ndarray:
         """(C, K, P) bool: the cell holding vertex v of candidate c is marked by another agent in slab k.
 
         vertices: (C, P, 3) float (m), NaN past ``count``; count: (C,) int. own=True: the scratch
         holds the asking agent's own set and that agent is in the count grid, so the test is
         count - scratch > 0; own=False: the agent is not in the count grid, test count > 0.
         Vertices outside the grid use the nearest border cell; entries past ``count`` are False.
+        slabs: (first, end), clipped to the grid's slabs and at least one: only those slabs are
+        read, the others are False (a caller that reads only its own flight's slabs need not pay
+        for the whole horizon's).
         """
         verts, cnt, _ = self._check_candidates(vertices, count, None)
+        first, end = self._window(*((0, self.slabs) if slabs is None else slabs))
         out = np.zeros((verts.shape[0], self.slabs, verts.shape[1]), np.uint8)
-        if out.size:
-            self._forbidden(verts, cnt, out, int(bool(own)))
+        if out.size and end > first:
+            self._forbidden(verts, cnt, out, int(bool(own)), first, end)
         return out.view(bool)
 
     # ------------------------------------------------------------------ helpers
@@ -369,11 +373,12 @@ class Occupancy:
 
     @ti.kernel
     def _forbidden(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),
-                   out: ti.types.ndarray(ndim=3), own: ti.i32):
+                   out: ti.types.ndarray(ndim=3), own: ti.i32, first: ti.i32, end: ti.i32):
         o = ti.static(self._origin)
         h = ti.static(self._spacing)
         shape = ti.static(self.grid.shape)
-        for c, k, v in ti.ndrange(verts.shape[0], self.slabs, verts.shape[1]):
+        for c, kk, v in ti.ndrange(verts.shape[0], end - first, verts.shape[1]):
+            k = first + kk
             if v < cnt[c]:
                 i = ti.min(ti.max(ti.cast(ti.floor((verts[c, v, 0] - o[0]) / h[0]), ti.i32), 0), shape[0] - 1)
                 j = ti.min(ti.max(ti.cast(ti.floor((verts[c, v, 1] - o[1]) / h[1]), ti.i32), 0), shape[1] - 1)

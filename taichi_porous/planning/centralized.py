@@ -80,7 +80,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 ctx.occupancy.clear_scratch()
                 continue
             conflicts += 1
-            new, reason = choose(ctx, a, st, static[a.id], forbidden_for(ctx, static[a.id]))
+            new, reason = choose(ctx, a, st, static[a.id], forbidden_for(ctx, static[a.id], agent=a, state=st))
             if new is None:
                 points = max(c.vertices.shape[0] for c in choices.values())
                 if levelset is None or levelset.max_points < points:  # re-planned paths may be longer
@@ -89,7 +89,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     risk = _density_risk(ctx, levelset, [choices[b.id] for b in agents if b.id != a.id],
                                          options.risk_gain)
                 steered = family(ctx, a, st, a.goal, risk=risk)
-                new, reason = choose(ctx, a, st, steered, forbidden_for(ctx, steered))
+                new, reason = choose(ctx, a, st, steered, forbidden_for(ctx, steered, agent=a, state=st))
             if new is None:
                 stuck = {"agent": a.id, "time": 0.0, "reason": f"sweep {sweep + 1}: {reason}"}
                 if a.id not in stuck_ids:

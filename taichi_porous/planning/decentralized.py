@@ -213,8 +213,9 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             mark(ctx, a, states[a.id], shared[a.id])
             if interval:
                 fam = shared[a.id]
-                return fam.size == 0 or bool(forbidden_for(ctx, fam)[:, risk_slabs].any())
-            forbidden = forbidden_for(ctx, own[a.id])
+                return fam.size == 0 or bool(forbidden_for(ctx, fam, slabs=(risk_slabs.start, risk_slabs.stop))
+                                             [:, risk_slabs].any())
+            forbidden = forbidden_for(ctx, own[a.id], agent=a, state=states[a.id])
             return own[a.id].size == 0 or choose(ctx, a, states[a.id], own[a.id], forbidden)[0] is None
 
         def others_risk():
@@ -399,7 +400,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         if not by_priority:
                             mark(ctx, a, st, shared[a.id])
                         fam = own[a.id]
-                        forbidden = forbidden_for(ctx, fam, own=not by_priority)
+                        forbidden = forbidden_for(ctx, fam, own=not by_priority, agent=a, state=st)
                         ctx.occupancy.clear_scratch()
                     if interval:
                         # hard over the commit window and the next one (without updates, over the

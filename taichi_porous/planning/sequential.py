@@ -44,7 +44,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         st = states[a.id]
         ctx.occupancy.clear_scratch()
         with ctx.timer.phase("prediction_sets"):
-            forbidden = forbidden_for(ctx, fam)
+            forbidden = forbidden_for(ctx, fam, agent=a, state=st)
         choice, reason = choose(ctx, a, st, fam, forbidden)
         if choice is None:
             failures.append({"agent": a.id, "time": 0.0, "reason": reason.replace(

@@ -351,7 +351,7 @@ def conflict_slab(ctx: Context, choice: Choice, own: bool = True, first: int = 0
     count minus the scratch, or with ``own=False`` the count), with the speed search's margin of
     one vertex each side of a slab's arc window; None if there is none."""
     one = Family(choice.vertices[None], np.array([choice.arc_step]), np.array([choice.length]), np.zeros(1, int))
-    forb = forbidden_for(ctx, one, own)[0]  # (K, P)
+    forb = forbidden_for(ctx, one, own, slabs=(first, ctx.slabs.count if last is None else last))[0]  # (K, P)
     win = trajectory_windows(ctx, None, choice)[0]
     idx = np.arange(choice.vertices.shape[0])[None, :]
     lo = np.floor(win[:, 0:1] / max(choice.arc_step, 1e-12)) - 1
@@ -361,13 +361,29 @@ def conflict_slab(ctx: Context, choice: Choice, own: bool = True, first: int = 0
     return int(first + k[0]) if k.size else None
 
 
-def forbidden_for(ctx: Context, fam: Family, own: bool = True) -> np.ndarray:
+def forbidden_for(ctx: Context, fam: Family, own: bool = True, agent: Agent | None = None,
+                  state: AgentState | None = None, slabs: tuple[int, int] | None = None) -> np.ndarray:
     """(C, K, P) bool: vertex cells marked by others per slab: count minus the scratch (``own``: the
-    scratch holds the agent's own set, which the count includes), or the count (the agent is not in it)."""
+    scratch holds the agent's own set, which the count includes), or the count (the agent is not in it).
+    Only the slabs ``choose`` reads for ``agent`` flying from ``state`` (``flight_slabs``), or
+    ``slabs`` = (first, end), are read when given; the others are False."""
     if fam.size == 0:
         return np.zeros((0, ctx.slabs.count, 2), bool)
+    if agent is not None:
+        slabs = flight_slabs(ctx, agent, state)
     return ctx.occupancy.forbidden(fam.vertices.astype(np.float32),
-                                   np.full(fam.size, fam.vertices.shape[1], np.int32), own)
+                                   np.full(fam.size, fam.vertices.shape[1], np.int32), own, slabs)
+
+
+def flight_slabs(ctx: Context, agent: Agent, state: AgentState) -> tuple[int, int]:
+    """(first, end) of the slabs ``choose`` reads for ``agent`` from ``state``: those of its speed
+    profile's steps, and with ``after_arrival = "hold"`` every later one (its goal must stay free)."""
+    t0 = max(state.time, agent.start_time)
+    _, slab_of_step = ctx.slabs.nodes(t0, agent.arrival_time)
+    if slab_of_step.size == 0:
+        return 0, ctx.slabs.count
+    end = ctx.slabs.count if ctx.scenario.after_arrival == "hold" else int(slab_of_step.max()) + 1
+    return int(slab_of_step.min()), end
 
 
 def record_prediction(ctx: Context, agent: Agent) -> None:
