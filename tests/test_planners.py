@@ -84,6 +84,17 @@ def test_emergency_landing_experiment():
     assert lander.arrived_at <= ev.at + ev.within
 
 
+@pytest.mark.parametrize("method", ["sequential", "centralized"])
+def test_planners_without_replanning_name_the_events_they_ignore(method):
+    """Sequential and centralized plans are made once: the emergency landing is not flown, the
+    verifier rejects the plan, and the failure says why (the event, its time, the planner that does)."""
+    s, p, report = _plan("paper-experiment", method, None)
+    ev = s.events[0]
+    assert p.status == "infeasible" and not report.ok
+    named = [f for f in p.failures if f["agent"] == ev.agent and f["time"] == ev.at]
+    assert len(named) == 1 and "emergency_landing" in named[0]["reason"] and "decentralized" in named[0]["reason"]
+
+
 def test_centralized_head_on_pair_converges():
     doc = {"version": 1, "name": "head-on", "separation": 0.3, "time_step": 0.1,
            "domain": {"min": [-2, -1, 0], "max": [2, 1, 0], "cells": [96, 48, 1]},

@@ -50,7 +50,7 @@ from scipy.optimize import Bounds, LinearConstraint, milp
 
 from ..io.plan import AgentPlan, Plan
 from ..scenario import Box, Cylinder, Scenario, Sphere
-from .result import PlanResult, time_base
+from .result import PlanResult, time_base, unmodelled_events
 
 NOTE = "point-mass model: no turn-rate or v_min constraint"
 UNMODELLED = ("turn_rate", "speed_min")  # the verifier's checks this model does not try to meet
@@ -336,8 +336,7 @@ def _unsupported(scn: Scenario) -> list[dict]:
     out = [{"agent": "*", "reason": f"milp: obstacles[{n}] of kind {o.kind!r} is not modelled "
             "(box, cylinder and sphere only)"} for n, o in enumerate(scn.obstacles)
            if not isinstance(o, (Box, Cylinder, Sphere))]
-    out += [{"agent": e.agent, "reason": f"milp: event {e.kind!r} is not modelled"} for e in scn.events]
-    return out
+    return out + unmodelled_events(scn, "milp")
 
 
 # ---------------------------------------------------------------- the model

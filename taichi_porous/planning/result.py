@@ -24,6 +24,15 @@ def inspection_of(ctx):
     return Inspection(ctx.grid, ctx.solid, ctx.slabs.edges, agents)
 
 
+def unmodelled_events(scenario, method: str) -> list[dict]:
+    """Failures naming each of the scenario's events, for a planner that plans every trajectory
+    once and so cannot replan at an event: its plan ignores the event (an emergency landing's
+    agent flies on to its goal), which ``verify`` would reject anyway; this says why."""
+    return [{"agent": e.agent, "time": float(e.at),
+             "reason": f"{method}: event {e.kind!r} at t={e.at:g}s is not modelled (the plan ignores it); "
+                       "--method decentralized replans every agent at it"} for e in scenario.events]
+
+
 def time_base(horizon: float, step: float) -> np.ndarray:
     n = int(np.ceil(horizon / step - 1e-9))
     return np.round(np.arange(n + 1) * step, 9)
@@ -62,6 +71,8 @@ def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> Pl
             pos[:, 2] = np.where(np.isfinite(pos[:, 0]), scn.domain.min[2], np.nan)
         seg = np.linalg.norm(np.diff(pos, axis=0), axis=1)
         agents.append(AgentPlan(a.id, pos, arrived_at, float(np.nansum(seg))))
+    if method != "decentralized":
+        failures = [*failures, *unmodelled_events(scn, method)]
     metrics = {
         "total_length": float(sum(a.length for a in agents)),
         "compute_seconds": float(sum(ctx.timer.seconds.values())),
