@@ -78,7 +78,6 @@ class _Workspace:
         builder.dense(ti.i, PCG_STEPS).place(self.pcg_history)
         builder.dense(ti.i, 3).place(self.pcg_state)
         self._tree = builder.finalize()
-        self.serial_pcg = True  # PoissonSolver.mg_serial_pcg of the problem loaded
 
     def destroy(self) -> None:
         """Free the fields (the workspace is unusable afterwards)."""
@@ -345,10 +344,11 @@ class _Workspace:
             self._correct()
             self._record(history, self._relres(bnorm, self.q, True), "mg")
 
-    def run_mgpcg(self, bnorm, tol, max_iter, history):
+    def run_mgpcg(self, bnorm, tol, max_iter, history, serial=True):
+        """``serial``: whole iterations in one launch (``_pcg_serial``) where the cycle is one."""
         self.mg.setup()
         self._record(history, self._relres(bnorm, self.res, True), "mgpcg")
-        if history[-1] > tol and max_iter > 0 and self.serial_pcg and self.mg.fused(0):
+        if history[-1] > tol and max_iter > 0 and serial and self.mg.fused(0):
             # the whole cycle is one single-threaded launch anyway: so is the whole iteration (its
             # four vector launches and their syncs cost about what the cycle does, 64 x 64 x 16)
             limit, fresh = DIVERGED * max(history[0], 1.0), 1
@@ -478,7 +478,7 @@ class PoissonSolver:
         history: list[float] = []
         if method == "mgpcg":
             try:
-                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history)
+                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history, self.mg_serial_pcg)
             except SolverError:
                 if self.mg_gamma == 1:
                     raise
@@ -490,7 +490,7 @@ class PoissonSolver:
                 ws, bnorm = self._load(kappa64, fixed, start)
                 ws.mg.gamma = 1
                 method, history = "mgpcg-v", []
-                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history)
+                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history, self.mg_serial_pcg)
         else:
             if method == "mg":
                 ws.run_mg(bnorm, tol, int(max_iter), history)
@@ -511,7 +511,6 @@ class PoissonSolver:
         mg = ws.mg
         mg.nu, mg.gamma, mg.omega = self.mg_nu, self.mg_gamma, self.mg_omega
         mg.coarse_sweeps, mg.w_min_cells = self.coarse_sweeps, self.mg_w_min_cells
-        ws.serial_pcg = self.mg_serial_pcg
         return ws, math.sqrt(ws.load(kappa64, fixed.astype(np.int8), start, self._weights))
 
     def products(self, kappa: np.ndarray, dirichlet: np.ndarray, x: np.ndarray, vectors: np.ndarray):

@@ -18,7 +18,7 @@ import numpy as np
 from ..kernels.levelset import LevelSetDensity
 from ..scenario import Scenario
 from ..engine import FamilyTask, Local
-from .result import PlanResult, assemble
+from .result import PlanResult, assemble, unmodelled_events
 from .sequential import plan as priority_plan
 from .sequential import priority_order
 from .single import (AgentState, Context, PlannerOptions, choose, conflict_slab, family, forbidden_for,
@@ -56,7 +56,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             failures.append({"agent": a.id, "time": 0.0, "reason": reason})
         choices[a.id] = c
     if failures:
-        return assemble(ctx, "centralized", {a.id: [] for a in agents}, states, failures)
+        return assemble(ctx, "centralized", {a.id: [] for a in agents}, states,
+                        failures + unmodelled_events(scenario, "centralized"))
     ctx.occupancy.reset()
     for a in agents:
         ctx.occupancy.clear_scratch()
@@ -126,6 +127,6 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     for a in agents:
         states[a.id].arrived, states[a.id].arrived_at = True, choices[a.id].arrival_time
         states[a.id].position = ctx.planar_point(choices[a.id].vertices[-1])
-    result = assemble(ctx, "centralized", pieces, states, failures)
+    result = assemble(ctx, "centralized", pieces, states, failures + unmodelled_events(scenario, "centralized"))
     result.plan.metrics["conflicts_per_sweep"] = history
     return result

@@ -71,8 +71,6 @@ def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> Pl
             pos[:, 2] = np.where(np.isfinite(pos[:, 0]), scn.domain.min[2], np.nan)
         seg = np.linalg.norm(np.diff(pos, axis=0), axis=1)
         agents.append(AgentPlan(a.id, pos, arrived_at, float(np.nansum(seg))))
-    if method != "decentralized":
-        failures = [*failures, *unmodelled_events(scn, method)]
     metrics = {
         "total_length": float(sum(a.length for a in agents)),
         "compute_seconds": float(sum(ctx.timer.seconds.values())),

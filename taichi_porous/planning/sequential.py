@@ -9,7 +9,7 @@ from __future__ import annotations
 from ..errors import InputError
 from ..scenario import Scenario
 from ..engine import FamilyTask, Local
-from .result import PlanResult, assemble
+from .result import PlanResult, assemble, unmodelled_events
 from .single import (AgentState, Context, PlannerOptions, choose, forbidden_for, mark_choice,
                      record_prediction)
 
@@ -58,4 +58,4 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         pieces[a.id].append((0.0, choice.arrival_time, choice))
         st.arrived, st.arrived_at = True, choice.arrival_time
         st.position = ctx.planar_point(choice.vertices[-1])
-    return assemble(ctx, "sequential", pieces, states, failures)
+    return assemble(ctx, "sequential", pieces, states, failures + unmodelled_events(scenario, "sequential"))
