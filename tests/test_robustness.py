@@ -127,9 +127,12 @@ def _start_and_wait(tmp_path, previous: bytes, ready: str, extra=(), session=Fal
     out = tmp_path / "plan.json"
     out.write_bytes(previous)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # SIGINT back to its default in the child: a test run started in the background of a script
+    # inherits it ignored (POSIX), and the plan would never see the Ctrl-C these tests send
     proc = subprocess.Popen([*PLAN, str(src), "--update-interval", "2", "--out", str(out), *extra], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=session)
+                            start_new_session=session,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     seen = []
     deadline = time.monotonic() + 120
     for line in proc.stderr:
