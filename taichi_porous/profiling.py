@@ -5,7 +5,7 @@ kernel profiler on (``runtime.init`` turns it on when ``TAICHI_POROUS_PROFILE=1`
 chosen at ``ti.init``). The first run pays the first-call overhead: JIT compilation or offline-cache
 loading of every kernel, and the allocation of fields per grid shape. The second run is warm;
 ``compile_seconds`` is first minus second (in total and per phase) and everything else is measured
-on the warm run: the planner's phase timers (``plan.metrics["phases"]``, wall seconds with a sync at
+on the warm run: the planner's phase timers (``PlanResult.phases``, exclusive wall seconds with a sync at
 each phase end), the host time outside every phase ("other"), and per-kernel device time summed over
 launches. Planning is deterministic, so both runs do the same work. The kernel profiler syncs after
 every launch, which makes the profiled wall time an upper bound of an unprofiled run's.
@@ -148,7 +148,7 @@ def _plan_once(scenario, method: str, options):
     planner = import_module(f"taichi_porous.planning.{method}").plan
     t0 = time.perf_counter()
     result = planner(scenario, options)
-    return time.perf_counter() - t0, result.plan
+    return time.perf_counter() - t0, result
 
 
 def _profile_worker(scenario, method, options, arch, precision) -> dict:
@@ -162,9 +162,10 @@ def _profile_worker(scenario, method, options, arch, precision) -> dict:
         raise RuntimeError("Taichi was initialised without its kernel profiler")
     cold_wall, cold = _plan_once(scenario, method, options)
     ti.profiler.clear_kernel_profiler_info()
-    wall, plan = _plan_once(scenario, method, options)
+    wall, result = _plan_once(scenario, method, options)
+    plan = result.plan
     kernels, kernel_total, kernel_count = _kernel_rows()
-    cold_phases = dict(cold.metrics.get("phases", {}))
+    cold_phases = dict(cold.phases)  # unrounded (the plan's metrics round to 0.1 ms)
     cold_phases["other"] = cold_wall - sum(cold_phases.values())
     return {
         "scenario": scenario.name, "method": method, "status": plan.status,
@@ -172,7 +173,7 @@ def _profile_worker(scenario, method, options, arch, precision) -> dict:
         "grid": list(scenario.grid.shape), "agents": len(scenario.agents),
         "init_seconds": info.init_seconds,
         "wall_seconds": wall, "first_run_seconds": cold_wall, "compile_seconds": max(0.0, cold_wall - wall),
-        "phases": _phase_rows(plan.metrics.get("phases", {}), wall, cold_phases),
+        "phases": _phase_rows(result.phases, wall, cold_phases),
         "kernel_seconds": kernel_total, "kernel_share_of_wall": kernel_total / wall if wall > 0 else 0.0,
         "kernel_count": kernel_count, "kernels": kernels,
         "peak_rss_bytes": peak_rss_bytes(),

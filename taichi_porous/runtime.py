@@ -142,20 +142,28 @@ def sync() -> None:
 
 
 class Timer:
-    """Accumulates wall seconds per named phase, for summaries and ``profile``."""
+    """Accumulates wall seconds per named phase, for summaries and ``profile``. A phase entered
+    inside another is the inner one's time only (the outer's excludes it), so phases never count
+    a second twice and add up to at most the wall time."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
+        self._inner: list[float] = []  # per open phase: seconds spent in phases inside it
 
     def phase(self, name: str):
         timer = self
 
         class _Phase:
             def __enter__(self_inner):
+                timer._inner.append(0.0)
                 self_inner.t0 = time.perf_counter()
 
             def __exit__(self_inner, *exc):
                 sync()
-                timer.seconds[name] = timer.seconds.get(name, 0.0) + time.perf_counter() - self_inner.t0
+                elapsed = time.perf_counter() - self_inner.t0
+                inner = timer._inner.pop()
+                timer.seconds[name] = timer.seconds.get(name, 0.0) + elapsed - inner
+                if timer._inner:
+                    timer._inner[-1] += elapsed
 
         return _Phase()

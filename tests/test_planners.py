@@ -210,10 +210,42 @@ def test_an_agent_covered_at_an_update_holds_its_trajectory_and_the_plan_stays_s
     assert flew and all(a.arrived_at is not None for a in flew)
     grounded = {a.id for a in p.agents} - {a.id for a in flew}
     assert grounded == {f["agent"] for f in p.failures}
-    # an agent is grounded only at the update before its departure: earlier failures are deferred
+    # an agent is grounded only at the last update by its departure (one departing at the next
+    # update flies this one's plan): earlier failures are deferred
     start = {a.id: a.start_time for a in s.agents}
-    assert all(f["time"] <= start[f["agent"]] < f["time"] + 15.0 for f in p.failures), p.failures
+    assert all(f["time"] <= start[f["agent"]] <= f["time"] + 15.0 for f in p.failures), p.failures
     assert p.metrics["steering"].get("deferred_departures", 0) >= 1  # that rule was exercised too
     assert {c.name for c in report.checks if not c.ok} <= {"format"}
     checked = {c.name for c in report.checks if c.checked}
     assert {"separation", "clearance", "speed_max", "speed_min", "turn_rate", "climb"} <= checked
+
+
+def test_a_waiting_agent_gets_one_map_only_family_and_is_known_an_update_before_it_departs():
+    """With updates, an agent waiting at its start has one map-only (round 0) family, a function
+    of the agent alone while it waits; it is planned from the epoch whose read window its set
+    reaches into, so not from t = 0 when it departs late, and always at least one update before
+    its departure (the others see its set then). The plan's checks still hold."""
+    from taichi_porous.bench.scenarios import random_city
+    from taichi_porous.engine import Local
+
+    interval = 10.0
+    s = scenario.from_dict(random_city(8, 2, cells=(48, 48, 8), size=(800.0, 800.0, 100.0), towers=6,
+                                       departure_window=120.0, after_arrival="remove"))
+    tasks = []
+
+    class Counting(Local):
+        def families(self, ctx, batch, progress=None):
+            tasks.extend((t.agent.id, t.state.time, t.state.airborne, t.risk is None) for t in batch)
+            return super().families(ctx, batch, progress)
+
+    result = decentralized.plan(s, _planner_options(16, interval, 0.1), engine=Counting())
+    for a in s.agents:
+        waiting = [t for aid, t, airborne, map_only in tasks if aid == a.id and map_only and not airborne]
+        assert len(waiting) <= 1, (a.id, waiting)
+        first = min(t for aid, t, *_ in tasks if aid == a.id)
+        if a.start_time >= interval:
+            assert first <= a.start_time - interval + 1e-9, (a.id, first, a.start_time)
+    late = max(s.agents, key=lambda a: a.start_time)
+    assert late.start_time > 60.0 and min(t for aid, t, *_ in tasks if aid == late.id) > 0.0
+    report = verify.verify(s, result.plan)
+    assert {c.name for c in report.checks if not c.ok} <= {"format"}, [c for c in report.checks if not c.ok]

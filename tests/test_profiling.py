@@ -158,3 +158,24 @@ def test_json_outputs_take_numpy_values_and_profile_json_parses():
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert out["mode"] == "onboard" and out["agent"] == "green" and out["wall_seconds"] > 0
+
+
+def test_a_phase_inside_another_counts_once():
+    """The planners time a phase inside another (a speed profile inside aggregation): the outer
+    phase excludes the inner one's time, so the phases never add up to more than the wall time."""
+    import time
+
+    from taichi_porous.runtime import Timer
+
+    timer = Timer()
+    t0 = time.perf_counter()
+    with timer.phase("outer"):
+        time.sleep(0.02)
+        with timer.phase("inner"):
+            time.sleep(0.03)
+        with timer.phase("outer"):  # the same name again inside itself
+            time.sleep(0.01)
+    wall = time.perf_counter() - t0
+    assert timer.seconds["inner"] >= 0.03
+    assert 0.03 <= timer.seconds["outer"] <= wall - timer.seconds["inner"]
+    assert sum(timer.seconds.values()) <= wall

@@ -13,7 +13,8 @@ separation and any other margin into ``radius``. Planar grids (nz == 1) measure 
 Distances are evaluated in the runtime precision (f32 by default), so a cell within rounding of
 the sphere may go either way: margins belong in ``radius``.
 
-Marking runs one thread per (candidate, vertex): it scans the K windows, then walks the (i, j)
+Marking runs one thread per (candidate, vertex): it scans the windows of its candidate's flight
+(the slabs between its first and last non-empty window), then walks the (i, j)
 columns of its ball, writing one contiguous run of z cells per column for each active slab. The
 box of everything marked is kept, and the box of each slab's marks, so ``add_scratch`` and
 ``clear_scratch`` touch only those.
@@ -73,6 +74,7 @@ class Occupancy:
         self._planar = bool(grid.planar)
         self._real = runtime.real_dtype()
         self._added = 0  # net number of add_scratch(+1) calls: bounds every count
+        self._box_known, self._box_value = False, None  # the host's copy of ``box`` (``_box``)
         self.reset()
 
     # ------------------------------------------------------------------ host API
@@ -98,7 +100,7 @@ class Occupancy:
         radius: dilation (m) >= 0. The scratch is cleared first unless ``accumulate`` (then the
         marks are OR-ed onto what it holds, e.g. a family passed in several batches). A cell is
         1 however many candidates or vertices reach it. No monotonicity of the windows in k is
-        assumed: each vertex scans its K windows (cheap next to its ball of cells).
+        assumed: each vertex scans its candidate's windows from the first non-empty one to the last.
         """
         verts, cnt, arcs = self._check_candidates(vertices, count, arc)
         win = np.ascontiguousarray(windows, dtype=runtime.np_real())
@@ -112,7 +114,8 @@ class Occupancy:
         if not accumulate:
             self.clear_scratch()
         if verts.shape[0] and verts.shape[1]:
-            self._mark(verts, cnt, arcs, win, radius + self._half_diag)
+            self._box_known = False
+            self._mark(verts, cnt, arcs, win, _spans(win), radius + self._half_diag)
 
     def add_scratch(self, sign: int = 1) -> None:
         """count += sign * scratch (sign = +1 adds the scratch's agent, -1 removes it)."""
@@ -244,13 +247,24 @@ class Occupancy:
         return verts, cnt, arcs
 
     def _box(self):
-        """Inclusive box (k0, k1, i0, i1, j0, j1, l0, l1) of the marks, or None if nothing is marked."""
-        b = self._read_box()
-        return None if b[1] < b[0] else tuple(int(v) for v in b)
+        """Inclusive box (k0, k1, i0, i1, j0, j1, l0, l1) of the marks, or None if nothing is marked.
+        Read from the device once per mark: until the next mark the host keeps it (``_box_known``;
+        a read waits for the device, and add and clear each ask for it)."""
+        if not self._box_known:
+            b = self._read_box()
+            self._box_value = None if b[1] < b[0] else tuple(int(v) for v in b)
+            self._box_known = True
+        return self._box_value
+
+    def _empty_box(self):
+        """Empty the boxes (nothing to do when they are known to be empty already)."""
+        if not (self._box_known and self._box_value is None):
+            self._empty_boxes()
+        self._box_known, self._box_value = True, None
 
     # one launch each (a field's to_numpy / from_numpy costs ~10 x more, and these run per mark)
     @ti.kernel
-    def _empty_box(self):
+    def _empty_boxes(self):
         for k in range(self.slabs):
             for a in ti.static(range(3)):
                 self.slab_box[k, 2 * a] = _BIG
@@ -282,7 +296,8 @@ class Occupancy:
 
     @ti.kernel
     def _mark(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),
-              arcs: ti.types.ndarray(ndim=2), win: ti.types.ndarray(ndim=3), reach: ti.f64):
+              arcs: ti.types.ndarray(ndim=2), win: ti.types.ndarray(ndim=3), spans: ti.types.ndarray(ndim=2),
+              reach: ti.f64):
         real = self._real
         o = ti.static(self._origin)
         h = ti.static(self._spacing)
@@ -297,7 +312,7 @@ class Occupancy:
                 s = arcs[c, v]
                 k0 = self.slabs
                 k1 = -1
-                for k in range(self.slabs):
+                for k in range(spans[c, 0], spans[c, 1] + 1):  # only where c's windows are not empty
                     if self._slab_active(win, c, k, s, ds):
                         k0 = ti.min(k0, k)
                         k1 = k
@@ -389,6 +404,18 @@ class Occupancy:
                 if own:
                     others -= ti.cast(self.scratch[k, i, j, l], ti.i32)
                 out[c, k, v] = ti.u8(1) if others > 0 else ti.u8(0)
+
+
+def _spans(win: np.ndarray) -> np.ndarray:
+    """int32 (C, 2): each candidate's first and last slab with a non-empty window in ``win``
+    (C, K, 2) (K and -1 when none): a vertex scans only those (a flight spans a part of the
+    horizon, and the scan of all K ran once per vertex)."""
+    nonempty = win[..., 0] <= win[..., 1]
+    k = win.shape[1]
+    some = nonempty.any(axis=1)
+    first = np.where(some, nonempty.argmax(axis=1), k)
+    last = np.where(some, k - 1 - nonempty[:, ::-1].argmax(axis=1), -1)
+    return np.stack([first, last], axis=1).astype(np.int32)
 
 
 @functools.lru_cache(maxsize=None)

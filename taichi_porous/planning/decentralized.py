@@ -136,6 +136,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     pieces: dict[str, list] = {a.id: [] for a in agents}
     failures: list[dict] = []  # agents in the air without a plan: planning stops at the first
     grounded: dict[str, dict] = {}  # agent id -> why it never takes off
+    waiting: dict[str, tuple] = {}  # agent id -> (agent, its round-0 (shared, own)) while on the ground
     say = progress or (lambda msg: None)
 
     for e, t_u in enumerate(epochs):
@@ -158,6 +159,15 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         # the near future whose prediction sets steer the fields: commit window and the next one
         look = options.risk_lookahead or max(2 * (interval or horizon), 0.25 * horizon)
         risk_end_slab = min(ctx.slabs.index(t_u + look - 1e-9) + 1, ctx.slabs.count)
+        # This epoch reads the count over the slabs before read_end only (steering, speed profiles
+        # and held trajectories, see below). An agent on the ground that departs after them has an
+        # empty set there, so it bears on no choice now, and its own would not be flown: it is
+        # planned from the update its set first reaches into (its family would be the same one:
+        # it still waits at its start)
+        read_end = max(lookahead_end_slab, risk_end_slab)
+        if read_end < ctx.slabs.count:
+            active = [a for a in active if states[a.id].airborne or states[a.id].arrived
+                      or a.start_time < ctx.slabs.edges[read_end]]
         # Families in rounds: round 0 from the map alone; in later rounds each agent's field is
         # steered by the others' prediction sets (the count minus its own). "sequential" rounds
         # (Gauss-Seidel, in the shared agent order) see the sets as they are replaced; in
@@ -173,8 +183,18 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             ctx.steering["continued"] = ctx.steering.get("continued", 0) + 1
 
         head = f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round"
-        tasks = [FamilyTask(a, states[a.id]) for a in active]
-        for a, (sh, ow) in zip(active, engine.families(ctx, tasks, lambda aid: say(f"{head} 1: field {aid}"))):
+        # round 0 of an agent still waiting at its start is a function of the agent alone (its
+        # state is its start, its flight starts at start_time): computed at its first epoch, reused
+        fresh = [a for a in active if states[a.id].airborne or waiting.get(a.id, (None,))[0] is not a]
+        tasks = [FamilyTask(a, states[a.id]) for a in fresh]
+        computed = dict(zip((a.id for a in fresh),
+                            engine.families(ctx, tasks, lambda aid: say(f"{head} 1: field {aid}"))))
+        for a in active:
+            sh, ow = computed[a.id] if a.id in computed else waiting[a.id][1]
+            if states[a.id].airborne:
+                waiting.pop(a.id, None)
+            else:
+                waiting[a.id] = (a, (sh, ow))
             shared[a.id], own[a.id] = sh, ow
             if ow.size == 0 and states[a.id].airborne and pieces[a.id] and not states[a.id].arrived:
                 # no new candidate from its state (typically: none turns off its heading within the
@@ -321,10 +341,11 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     keep(a, *shared_family(ctx, a, states[a.id], risk))
                     with ctx.timer.phase("aggregation"):
                         put_in(a)
-        for a in active:
-            mark(ctx, a, states[a.id], shared[a.id])
-            record_prediction(ctx, a)
-        ctx.occupancy.clear_scratch()
+        if ctx.inspect:  # the viewer's copy of each set (marking them costs a tenth of a plan)
+            for a in active:
+                mark(ctx, a, states[a.id], shared[a.id])
+                record_prediction(ctx, a)
+            ctx.occupancy.clear_scratch()
         # By priority, an agent in the air whose set is covered by higher ones keeps the trajectory
         # it flies (its last choice, which every agent can rebuild like the family it came from)
         # and ranks above every other flying agent, with that trajectory's tight sweep for its set:

@@ -44,15 +44,18 @@ class Slabs:
 
     def index(self, t: float) -> int:
         """Slab containing time t (the last one for t at or past the end)."""
-        return int(np.clip(np.searchsorted(self.edges, t, side="right") - 1, 0, self.count - 1))
+        return int(self.indices(np.asarray(t, float)))
+
+    def indices(self, t: np.ndarray) -> np.ndarray:
+        """``index`` of every time in ``t`` (any shape), int32."""
+        return np.clip(np.searchsorted(self.edges, t, side="right") - 1, 0, self.count - 1).astype(np.int32)
 
     def nodes(self, t0: float, deadline: float):
         """Time nodes for a speed profile from t0 to the deadline: t0, the edges strictly between,
         the deadline; and the slab of each step. Returns (node_times (M+1,), slab_of_step (M,))."""
         inner = self.edges[(self.edges > t0 + 1e-9) & (self.edges < deadline - 1e-9)]
         times = np.concatenate([[t0], inner, [deadline]])
-        slab = np.array([self.index(0.5 * (a + b)) for a, b in zip(times[:-1], times[1:])], np.int32)
-        return times, slab
+        return times, self.indices(0.5 * (times[:-1] + times[1:]))
 
 
 FINE_SLAB_BYTES = 64 << 20  # count grid (int16) + scratch (uint8) allowed for time-step slabs
