@@ -174,8 +174,10 @@ def test_fused_small_levels_match_launches_per_level(planar):
         assert np.abs(f.u - per_level.u).max() <= 1e-6
     # whole MGPCG iterations in one launch (the default here) against a launch per vector step
     # around the same one-launch cycle: the same operations, their sums in another order
+    assert solver.serial_iterations()
     solver.mg_serial_pcg = False
     try:
+        assert not solver.serial_iterations()
         stepped = solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-8)
     finally:
         solver.mg_serial_pcg = True
@@ -183,6 +185,16 @@ def test_fused_small_levels_match_launches_per_level(planar):
     assert serial.iterations == stepped.iterations
     np.testing.assert_allclose(serial.residual_history, stepped.residual_history, rtol=1e-5, atol=1e-14)
     assert np.abs(serial.u - stepped.u).max() <= 1e-10
+
+
+def test_bench_solve_times_serial_iterations_against_stepped_ones_on_one_problem():
+    from taichi_porous.bench import solve
+
+    r = solve.run(n=12, repeats=1, baselines=False, serial_n=16)["serial"]
+    assert r["cells"] == 16**3 and r["applies"] == poisson.solver_for(ref.obstacle_problem(16)[0]).serial_iterations()
+    assert r["serial"]["iterations"] == r["stepped"]["iterations"] > 0
+    assert r["stepped_over_serial"] == r["stepped"]["seconds"] / r["serial"]["seconds"] > 0
+    assert poisson.solver_for(ref.obstacle_problem(16)[0]).mg_serial_pcg  # left as it was
 
 
 def test_one_thread_per_cell_loops(monkeypatch):

@@ -14,6 +14,10 @@ ball (u = 1) and a goal ball (u = 0), tolerance 1e-6 on ``||b - A u|| / ||b||``.
 - bandwidth: one finest-level red-black smoothing sweep's minimal traffic (bytes read and written
   once each, ``PoissonSolver.smoother_bytes``) over its median time, against a numpy copy of an
   array of half that size (read + write), measured in the same run.
+- serial: on ``serial_n``^3 cells (the size of a planning field), MGPCG with whole iterations
+  in one single-threaded launch (``PoissonSolver.mg_serial_pcg``, where the cycle is one launch:
+  CPU, at most 65536 cells, one or two threads; ``applies`` says whether it does here) against a
+  launch per vector step, medians of ``repeats`` solves each after a first, in the same run.
 All relres figures are recomputed from the reference matrix (independent of the Taichi code).
 """
 from __future__ import annotations
@@ -95,9 +99,29 @@ def _bandwidth(solver: poisson.PoissonSolver, repeats: int) -> dict:
             "sweep_seconds": sweep, "bytes_per_sweep": nbytes}
 
 
-def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0, baselines: bool = True) -> dict:
+def _serial_vs_stepped(n: int, repeats: int) -> dict:
+    grid, kappa, dirichlet = reference.obstacle_problem(n)
+    solver = poisson.solver_for(grid)
+    out = {"n": n, "cells": grid.cells, "applies": solver.serial_iterations()}
+    try:
+        for name, serial in (("serial", True), ("stepped", False)):
+            solver.mg_serial_pcg = serial
+            solver.solve(kappa, dirichlet, method="mgpcg", tol=TOL)  # compile apart
+            results = []
+            seconds = _median_seconds(lambda: results.append(solver.solve(kappa, dirichlet, method="mgpcg", tol=TOL)),
+                                      repeats)
+            out[name] = {"seconds": seconds, "iterations": results[-1].iterations}
+    finally:
+        solver.mg_serial_pcg = True  # the solver is the process's one for this grid
+    out["stepped_over_serial"] = out["stepped"]["seconds"] / out["serial"]["seconds"]
+    return out
+
+
+def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0, baselines: bool = True,
+        serial_n: int | None = 40) -> dict:
     """Benchmark on n^3 cells; returns the figures described in the module docstring (without
-    scipy CG, pyamg and the bandwidth unless ``baselines``)."""
+    scipy CG, pyamg and the bandwidth unless ``baselines``, without ``serial`` when ``serial_n``
+    is None)."""
     info = runtime.ensure()
     grid, kappa, dirichlet = reference.obstacle_problem(n)
     solver = poisson.solver_for(grid)
@@ -115,6 +139,8 @@ def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0, baselines: bo
            "ours": ours}
     if baselines:
         out.update(scipy_cg=_scipy_cg(system, cg_seconds), pyamg=_pyamg(system), bandwidth=_bandwidth(solver, repeats))
+    if serial_n:
+        out["serial"] = _serial_vs_stepped(serial_n, repeats)
     return out
 
 

@@ -73,6 +73,7 @@ class Occupancy:
         self._half_diag = float(grid.half_diagonal)
         self._planar = bool(grid.planar)
         self._real = runtime.real_dtype()
+        self._cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)  # a thread per slab (``_add``)
         self._added = 0  # net number of add_scratch(+1) calls: bounds every count
         self._box_known, self._box_value = False, None  # the host's copy of ``box`` (``_box``)
         self.reset()
@@ -362,29 +363,47 @@ class Occupancy:
     def _in_slab_box(self, k, i, j) -> bool:
         return (self.slab_box[k, 0] <= i <= self.slab_box[k, 1]) and (self.slab_box[k, 2] <= j <= self.slab_box[k, 3])
 
+    @ti.func
+    def _add_cell(self, sign, tracked, k, i, j, l):
+        # each count cell has one writer, so a plain read-modify-write; held (per cell, over the
+        # slabs [t0, t1)) is shared by the slabs, so atomic
+        old = ti.cast(self.count[k, i, j, l], ti.i32)
+        c = old + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
+        self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
+        if tracked and (old > 0) != (c > 0):
+            ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
+
     @ti.kernel
     def _add(self, sign: ti.i32, t0: ti.i32, t1: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32,
              j0: ti.i32, j1: ti.i32):
-        # Parallel over (k, i, j) columns of the box, skipping those outside slab k's box, a
-        # contiguous serial run over l: each count cell has one writer, so a plain
-        # read-modify-write; held (per cell, over the slabs [t0, t1)) is shared by the slabs, so atomic.
-        for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
-            if not self._in_slab_box(k, i, j):
-                continue
-            tracked = t0 <= k < t1
-            for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                old = ti.cast(self.count[k, i, j, l], ti.i32)
-                c = old + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
-                self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
-                if tracked and (old > 0) != (c > 0):
-                    ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
+        if ti.static(self._cpu):
+            # a thread per slab walks that slab's own box (a set's slabs hold short stretches of
+            # it: their boxes add up to far fewer columns than K x the box of the whole set)
+            for k in range(k0, k1 + 1):
+                for i, j in ti.ndrange((self.slab_box[k, 0], self.slab_box[k, 1] + 1),
+                                       (self.slab_box[k, 2], self.slab_box[k, 3] + 1)):
+                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
+                        self._add_cell(sign, t0 <= k < t1, k, i, j, l)
+        else:
+            # a thread per (k, i, j) column of the whole box, those outside slab k's box skipped
+            for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
+                if self._in_slab_box(k, i, j):
+                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
+                        self._add_cell(sign, t0 <= k < t1, k, i, j, l)
 
     @ti.kernel
     def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32):
-        for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
-            if self._in_slab_box(k, i, j):
-                for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                    self.scratch[k, i, j, l] = ti.u8(0)
+        if ti.static(self._cpu):  # as _add
+            for k in range(k0, k1 + 1):
+                for i, j in ti.ndrange((self.slab_box[k, 0], self.slab_box[k, 1] + 1),
+                                       (self.slab_box[k, 2], self.slab_box[k, 3] + 1)):
+                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
+                        self.scratch[k, i, j, l] = ti.u8(0)
+        else:
+            for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
+                if self._in_slab_box(k, i, j):
+                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
+                        self.scratch[k, i, j, l] = ti.u8(0)
 
     @ti.kernel
     def _forbidden(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),

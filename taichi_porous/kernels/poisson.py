@@ -504,6 +504,13 @@ class PoissonSolver:
         ws.extract(u)
         return SolveResult(u, method, len(history) - 1, relres, tuple(history), time.perf_counter() - t0)
 
+    def serial_iterations(self) -> bool:
+        """Whether MGPCG runs whole iterations in one launch on this grid (``mg_serial_pcg`` and a
+        cycle that is one single-threaded launch here)."""
+        ws = _workspace(self.grid.ndim, self.cells)
+        ws.bind(self.levels)
+        return bool(self.mg_serial_pcg and ws.mg.fused(0))
+
     def _load(self, kappa64: np.ndarray, fixed: np.ndarray, start: np.ndarray):
         """Bind the process's workspace to this grid and load the problem: (workspace, ||b||)."""
         ws = _workspace(self.grid.ndim, self.cells)
