@@ -39,8 +39,8 @@ from ..scenario import Scenario
 from .result import PlanResult, assemble
 from .sequential import priority_order
 from ..engine import FamilyTask, Local
-from .single import (AgentState, Context, PlannerOptions, choose, conflict_slab, continuation, forbidden_for, mark,
-                     mark_choice, record_prediction, shared_family)
+from .single import (AgentState, Context, PlannerOptions, choose, conflict_slab, continuation, flight_slabs,
+                     forbidden_for, mark, mark_choice, record_prediction, shared_family)
 
 
 _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
@@ -421,14 +421,18 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         if not by_priority:
                             mark(ctx, a, st, shared[a.id])
                         fam = own[a.id]
-                        forbidden = forbidden_for(ctx, fam, own=not by_priority, agent=a, state=st)
-                        ctx.occupancy.clear_scratch()
-                    if interval:
                         # hard over the commit window and the next one (without updates, over the
                         # whole flight): a UAV clear of the others only up to the next update can be
                         # left there head-on to one, too close for any turn within its limits; so
-                        # trajectories held at that update are clear of each other over its window
-                        forbidden[:, lookahead_end_slab:] = False
+                        # trajectories held at that update are clear of each other over its window.
+                        # Later slabs are not read (False)
+                        first, end = flight_slabs(ctx, a, st)
+                        if interval:
+                            end = min(end, lookahead_end_slab)
+                        forbidden = forbidden_for(ctx, fam, own=not by_priority, slabs=(first, end))
+                        if interval:  # a flight that starts after the window: one slab was read
+                            forbidden[:, lookahead_end_slab:] = False
+                        ctx.occupancy.clear_scratch()
                     choice, reason = choose(ctx, a, st, fam, forbidden)
                     if choice is None and t_end < a.start_time:
                         # it departs after the next update and plans again then, from the sets
