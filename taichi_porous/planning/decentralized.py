@@ -27,7 +27,10 @@ held trajectory that meets one held above it is refused and its agent plans from
 the top; if that fails too, it holds its trajectory when that is clear over the commit window
 alone, else planning stops. An agent that departs after the next update and finds no plan now
 is not failed: it plans again at that update, like every agent (a plan found now would not be
-flown either).
+flown either). One on the ground whose set is empty over every slab an epoch reads (its steering
+window, its commit window and the next) is not planned in that epoch at all: it bears on no
+choice made then. While an agent waits at its start its map-only family is a function of the
+agent alone, so it is computed once.
 """
 from __future__ import annotations
 
@@ -225,8 +228,9 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         def in_conflict(a):
             """Whether a's field is steered this round; leaves a's set in the scratch. Without
             updates, when no speed profile on its family keeps out of all the others' current sets
-            (steering serves to find one; the choice is final). With updates, when its set meets
-            theirs in the steering window at all: the next epoch starts from where it then is, and
+            (steering serves to find one; the choice is final). With updates, when a vertex of its
+            family lies in a cell the others' sets hold in some slab of the steering window (at
+            all, whichever slab the agent is in then): the next epoch starts from where it then is, and
             families steered apart leave room for it (measured: keeping those that merely had a
             profile left the Fig. 11 pair covered at the first update). Either test is a function
             of shared information like the rest; an empty family is steered."""
