@@ -204,7 +204,7 @@ def profile(scenario, method: str = "decentralized", options=None, onboard_agent
 def _onboard_once(scenario, agent_id: str, options) -> dict:
     """Replan ``agent_id`` at t = 0 from shared information only (module docstring)."""
     from .planning.single import shared_family
-    from .planning.single import AgentState, Context, choose, forbidden_for, mark
+    from .planning.single import AgentState, Context, choose, flight_slabs, forbidden_for, mark
 
     t0 = time.perf_counter()
     me = scenario.agent(agent_id)
@@ -222,12 +222,12 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
             occ.add_scratch(+1)
             occ.clear_scratch()
     _, own = shared_family(ctx, me, state[me.id])
+    first, end = flight_slabs(ctx, me, state[me.id])
+    if options.update_interval:  # hard only over the commit window; later slabs are not read (False)
+        end = min(end, ctx.slabs.index(min(options.update_interval, scenario.horizon) - 1e-9) + 1)
     with ctx.timer.phase("prediction_sets"):
         # the scratch is empty and the agent is not in the count
-        forbidden = forbidden_for(ctx, own, agent=me, state=state[me.id])
-    if options.update_interval:  # hard only over the commit window, as the planner does
-        commit_end = ctx.slabs.index(min(options.update_interval, scenario.horizon) - 1e-9) + 1
-        forbidden[:, commit_end:] = False
+        forbidden = forbidden_for(ctx, own, slabs=(first, end))
     choice, reason = choose(ctx, me, state[me.id], own, forbidden)
     wall = time.perf_counter() - t0
     return {"wall_seconds": wall, "phases": dict(ctx.timer.seconds), "solved": choice is not None,

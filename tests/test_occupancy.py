@@ -120,10 +120,20 @@ def test_mark_is_conservative(planar):
     assert checked > 100
 
 
-def test_count_is_sum_of_scratches_and_remove():
+def _occupancy(grid, slabs, column_loops):
+    """An Occupancy; with ``column_loops`` its add and clear compile the loops GPUs get (a thread
+    per (k, i, j) column of the whole box), checked here on the CPU like the per-slab ones."""
+    occ = Occupancy(grid, slabs)
+    if column_loops:
+        occ._cpu = False  # read when add and clear first compile, after construction
+    return occ
+
+
+@pytest.mark.parametrize("column_loops", [False, True])
+def test_count_is_sum_of_scratches_and_remove(column_loops):
     rng = np.random.default_rng(3)
     grid = _grid(False)
-    occ = Occupancy(grid, K)
+    occ = _occupancy(grid, K, column_loops)
     agents = [_agent(rng, grid) for _ in range(4)]
     radius = 0.6
     scratches = []
@@ -189,6 +199,9 @@ def test_forbidden_excludes_own_marks(planar):
         part = occ.forbidden(verts, count, own=True, slabs=(first, end))
         np.testing.assert_array_equal(part[:, first:end], expected[:, first:end])
         assert not part[:, :first].any() and not part[:, end:].any()
+        # an empty window (end <= first, or past the last slab) reads nothing
+        assert expected.any() and not occ.forbidden(verts, count, own=True, slabs=(end, first)).any()
+        assert not occ.forbidden(verts, count, own=True, slabs=(K, K + 2)).any()
 
 
 def test_memory_and_overflow_guard():
@@ -239,15 +252,15 @@ def test_occupied_fraction_matches_numpy():
     assert np.allclose(occ.occupied_fraction(0, 6, minus_scratch=True), want)
 
 
-def test_tracked_window_fraction_follows_adds_and_removals():
+@pytest.mark.parametrize("column_loops", [False, True])
+def test_tracked_window_fraction_follows_adds_and_removals(column_loops):
     """With a tracked window, occupied_fraction of that window comes from per-cell counts kept by
     add_scratch: after random marks added and removed (some twice) it equals numpy's fraction of
     the count grid, for a window tracked before and one tracked after the adds."""
     from taichi_porous.grid import Grid
-    from taichi_porous.kernels.occupancy import Occupancy
 
     g = Grid.from_bounds([0, 0, 0], [2, 2, 1], cells=[12, 10, 4])
-    occ = Occupancy(g, 6)
+    occ = _occupancy(g, 6, column_loops)
     occ.reset()
     occ.track(1, 5)
     rng = np.random.default_rng(11)

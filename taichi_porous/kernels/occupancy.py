@@ -73,7 +73,7 @@ class Occupancy:
         self._half_diag = float(grid.half_diagonal)
         self._planar = bool(grid.planar)
         self._real = runtime.real_dtype()
-        self._cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)  # a thread per slab (``_add``)
+        self._cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)  # a thread per slab (``_for_marked``)
         self._added = 0  # net number of add_scratch(+1) calls: bounds every count
         self._box_known, self._box_value = False, None  # the host's copy of ``box`` (``_box``)
         self.reset()
@@ -212,12 +212,14 @@ class Occupancy:
         holds the asking agent's own set and that agent is in the count grid, so the test is
         count - scratch > 0; own=False: the agent is not in the count grid, test count > 0.
         Vertices outside the grid use the nearest border cell; entries past ``count`` are False.
-        slabs: (first, end), clipped to the grid's slabs and at least one: only those slabs are
-        read, the others are False (a caller that reads only its own flight's slabs need not pay
-        for the whole horizon's).
+        slabs: (first, end), clipped to the grid's slabs: only those slabs are read (none when
+        end <= first), the others are False (a caller that reads only its own flight's slabs need
+        not pay for the whole horizon's).
         """
         verts, cnt, _ = self._check_candidates(vertices, count, None)
-        first, end = self._window(*((0, self.slabs) if slabs is None else slabs))
+        first, end = (0, self.slabs) if slabs is None else slabs
+        first = min(max(int(first), 0), self.slabs)
+        end = min(max(int(end), first), self.slabs)
         out = np.zeros((verts.shape[0], self.slabs, verts.shape[1]), np.uint8)
         if out.size and end > first:
             self._forbidden(verts, cnt, out, int(bool(own)), first, end)
@@ -364,46 +366,46 @@ class Occupancy:
         return (self.slab_box[k, 0] <= i <= self.slab_box[k, 1]) and (self.slab_box[k, 2] <= j <= self.slab_box[k, 3])
 
     @ti.func
-    def _add_cell(self, sign, tracked, k, i, j, l):
+    def _for_marked(self, k0, k1, i0, i1, j0, j1, body: ti.template(), sign, t0, t1):
+        """``body(k, i, j, l, sign, t0, t1)`` on every cell of each slab's box in slabs [k0, k1]
+        ((i0..i1, j0..j1): the box of all of them). On CPU a thread per slab walks that slab's own
+        box (a set's slabs hold short stretches of it: their boxes add up to far fewer columns than
+        K x the whole box); elsewhere a thread per (k, i, j) column of the whole box skips those
+        outside slab k's box."""
+        if ti.static(self._cpu):
+            for k in range(k0, k1 + 1):
+                for i, j in ti.ndrange((self.slab_box[k, 0], self.slab_box[k, 1] + 1),
+                                       (self.slab_box[k, 2], self.slab_box[k, 3] + 1)):
+                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
+                        body(k, i, j, l, sign, t0, t1)
+        else:
+            for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
+                if self._in_slab_box(k, i, j):
+                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
+                        body(k, i, j, l, sign, t0, t1)
+
+    @ti.func
+    def _add_cell(self, k, i, j, l, sign, t0, t1):
         # each count cell has one writer, so a plain read-modify-write; held (per cell, over the
         # slabs [t0, t1)) is shared by the slabs, so atomic
         old = ti.cast(self.count[k, i, j, l], ti.i32)
         c = old + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
         self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
-        if tracked and (old > 0) != (c > 0):
+        if t0 <= k < t1 and (old > 0) != (c > 0):
             ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
+
+    @ti.func
+    def _clear_cell(self, k, i, j, l, unused_sign, unused_t0, unused_t1):
+        self.scratch[k, i, j, l] = ti.u8(0)
 
     @ti.kernel
     def _add(self, sign: ti.i32, t0: ti.i32, t1: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32,
              j0: ti.i32, j1: ti.i32):
-        if ti.static(self._cpu):
-            # a thread per slab walks that slab's own box (a set's slabs hold short stretches of
-            # it: their boxes add up to far fewer columns than K x the box of the whole set)
-            for k in range(k0, k1 + 1):
-                for i, j in ti.ndrange((self.slab_box[k, 0], self.slab_box[k, 1] + 1),
-                                       (self.slab_box[k, 2], self.slab_box[k, 3] + 1)):
-                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                        self._add_cell(sign, t0 <= k < t1, k, i, j, l)
-        else:
-            # a thread per (k, i, j) column of the whole box, those outside slab k's box skipped
-            for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
-                if self._in_slab_box(k, i, j):
-                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                        self._add_cell(sign, t0 <= k < t1, k, i, j, l)
+        self._for_marked(k0, k1, i0, i1, j0, j1, self._add_cell, sign, t0, t1)
 
     @ti.kernel
     def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32):
-        if ti.static(self._cpu):  # as _add
-            for k in range(k0, k1 + 1):
-                for i, j in ti.ndrange((self.slab_box[k, 0], self.slab_box[k, 1] + 1),
-                                       (self.slab_box[k, 2], self.slab_box[k, 3] + 1)):
-                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                        self.scratch[k, i, j, l] = ti.u8(0)
-        else:
-            for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
-                if self._in_slab_box(k, i, j):
-                    for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                        self.scratch[k, i, j, l] = ti.u8(0)
+        self._for_marked(k0, k1, i0, i1, j0, j1, self._clear_cell, 0, 0, 0)
 
     @ti.kernel
     def _forbidden(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),

@@ -237,8 +237,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             mark(ctx, a, states[a.id], shared[a.id])
             if interval:
                 fam = shared[a.id]
-                return fam.size == 0 or bool(forbidden_for(ctx, fam, slabs=(risk_slabs.start, risk_slabs.stop))
-                                             [:, risk_slabs].any())
+                return fam.size == 0 or bool(forbidden_for(ctx, fam, slabs=(risk_slabs.start, risk_slabs.stop)).any())
             forbidden = forbidden_for(ctx, own[a.id], agent=a, state=states[a.id])
             return own[a.id].size == 0 or choose(ctx, a, states[a.id], own[a.id], forbidden)[0] is None
 
@@ -345,7 +344,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     keep(a, *shared_family(ctx, a, states[a.id], risk))
                     with ctx.timer.phase("aggregation"):
                         put_in(a)
-        if ctx.inspect:  # the viewer's copy of each set (marking them costs a tenth of a plan)
+        if ctx.inspect:  # the viewer's copy of each set (a mark per agent and epoch, for nothing otherwise)
             for a in active:
                 mark(ctx, a, states[a.id], shared[a.id])
                 record_prediction(ctx, a)
@@ -434,8 +433,6 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         if interval:
                             end = min(end, lookahead_end_slab)
                         forbidden = forbidden_for(ctx, fam, own=not by_priority, slabs=(first, end))
-                        if interval:  # a flight that starts after the window: one slab was read
-                            forbidden[:, lookahead_end_slab:] = False
                         ctx.occupancy.clear_scratch()
                     choice, reason = choose(ctx, a, st, fam, forbidden)
                     if choice is None and t_end < a.start_time:
