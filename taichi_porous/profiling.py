@@ -30,6 +30,7 @@ import re
 import time
 import traceback
 
+from .children import exit_with_parent
 from .resources import peak_rss_bytes
 
 TOP_KERNELS = 15
@@ -92,6 +93,7 @@ def _kernel_rows(top: int = TOP_KERNELS) -> tuple[list, float, int]:
 
 
 def _child(target, conn, args) -> None:
+    exit_with_parent()
     try:
         conn.send(("ok", target(*args)))
     except BaseException:  # noqa: BLE001 - everything goes back to the parent as text
@@ -203,8 +205,8 @@ def profile(scenario, method: str = "decentralized", options=None, onboard_agent
 # ------------------------------------------------------------------------------------ onboard
 def _onboard_once(scenario, agent_id: str, options) -> dict:
     """Replan ``agent_id`` at t = 0 from shared information only (module docstring)."""
-    from .planning.single import shared_family
-    from .planning.single import AgentState, Context, choose, flight_slabs, forbidden_for, mark
+    from .planning.decentralized import hard_end_slab
+    from .planning.single import AgentState, Context, choose, flight_slabs, forbidden_for, mark, shared_family
 
     t0 = time.perf_counter()
     me = scenario.agent(agent_id)
@@ -223,8 +225,10 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
             occ.clear_scratch()
     _, own = shared_family(ctx, me, state[me.id])
     first, end = flight_slabs(ctx, me, state[me.id])
-    if options.update_interval:  # hard only over the commit window; later slabs are not read (False)
-        end = min(end, ctx.slabs.index(min(options.update_interval, scenario.horizon) - 1e-9) + 1)
+    if options.update_interval:  # as the planner's first epoch: hard over the commit window and the next
+        step = scenario.time_step
+        interval = max(step, round(options.update_interval / step) * step)
+        end = min(end, hard_end_slab(ctx.slabs, min(interval, scenario.horizon), interval, scenario.horizon))
     with ctx.timer.phase("prediction_sets"):
         # the scratch is empty and the agent is not in the count
         forbidden = forbidden_for(ctx, own, slabs=(first, end))
@@ -234,6 +238,7 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
             "reason": reason, "arrival_time": None if choice is None else float(choice.arrival_time),
             "candidates": int(own.size), "length": None if choice is None else float(choice.length),
             "count_grid_bytes": int(occ.memory_bytes()), "slabs": int(ctx.slabs.count),
+            "hard_until_seconds": float(ctx.slabs.edges[end]) if end > first else None,
             "neighbours": len(scenario.agents) - 1}
 
 

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from taichi_porous import scenario, verify
 from taichi_porous.cli import _planner_options, run_plan
 from taichi_porous.io import plan as plan_io
-from taichi_porous.planning import decentralized
+from taichi_porous.planning import centralized, decentralized
 
 from conftest import SCENARIOS
 
@@ -93,6 +93,18 @@ def test_planners_without_replanning_name_the_events_they_ignore(method):
     assert p.status == "infeasible" and not report.ok
     named = [f for f in p.failures if f["agent"] == ev.agent and f["time"] == ev.at]
     assert len(named) == 1 and "emergency_landing" in named[0]["reason"] and "decentralized" in named[0]["reason"]
+    assert named[0]["reason"].startswith(f"{method}:")
+
+
+def test_centralized_fallback_names_itself_in_the_events_it_ignores():
+    """With no sweep allowed centralized falls back to its priority pass at once; the pass's
+    failures are the centralized plan's, and say so."""
+    s = scenario.load(SCENARIOS / "paper-experiment.toml")
+    p = centralized.plan(s, _planner_options(64, None, 0.1), max_sweeps=0).plan
+    assert p.method == "centralized" and "fallback" in p.metrics
+    ev = s.events[0]
+    named = [f for f in p.failures if f["agent"] == ev.agent and f["time"] == ev.at]
+    assert len(named) == 1 and named[0]["reason"].startswith("centralized: event 'emergency_landing'")
 
 
 def test_centralized_head_on_pair_converges():

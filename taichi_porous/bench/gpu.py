@@ -17,6 +17,9 @@ import sys
 
 
 def _kernels(arch: str, n: int, seeds: int, out) -> None:
+    from ..children import exit_with_parent
+
+    exit_with_parent()
     try:
         from .. import runtime
         from . import solve, trace

@@ -44,10 +44,12 @@ def city_for(agents: int, city: dict) -> tuple[dict, float | None]:
 def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, field_coarsen, round_update,
          out) -> None:
     from .. import runtime, scenario
+    from ..children import exit_with_parent
     from ..cli import _planner_options, _slab_count, run_plan
     from ..engine import engine_for
     from .scenarios import random_city
 
+    exit_with_parent()
     runtime.init(arch or "cpu")
     row = {"agents": agents, "seed": seed, "engine": engine_name}
     engine = engine_for(engine_name)

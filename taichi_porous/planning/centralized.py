@@ -67,6 +67,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     levelset = None
     history = []
     stuck_ids = []  # in the order they first got stuck
+    stuck = None
     for sweep in range(max_sweeps):
         conflicts = 0
         stuck = None
@@ -106,11 +107,12 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         history.append(conflicts)
         if conflicts == 0:
             break
-    if history[-1] != 0:
+    if not history or history[-1] != 0:  # no sweep allowed (max_sweeps 0), or conflicts left
         order = stuck_ids + [a.id for a in priority_order(scenario) if a.id not in stuck_ids]
         say(f"centralized: {max_sweeps} sweeps left conflicts; priority pass {','.join(order)}")
-        fallback = priority_plan(scenario, options, progress, order=order, engine=engine)
-        sweeps = stuck or {"agent": "*", "time": 0.0, "reason": f"conflicts remain after {max_sweeps} sweeps"}
+        fallback = priority_plan(scenario, options, progress, order=order, engine=engine, method="centralized")
+        sweeps = stuck or {"agent": "*", "time": 0.0, "reason": f"conflicts remain after {max_sweeps} sweeps"
+                                                     if max_sweeps else "no sweep allowed"}
         plan = replace(fallback.plan, method="centralized",
                        failures=tuple(fallback.plan.failures) + ((sweeps,) if fallback.plan.failures else ()),
                        metrics={**fallback.plan.metrics, "conflicts_per_sweep": history,

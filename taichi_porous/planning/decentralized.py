@@ -93,6 +93,13 @@ def _mark_kept(ctx, held, t_u: float) -> None:
             ctx.occupancy.clear_scratch()
 
 
+def hard_end_slab(slabs, t_end: float, interval, horizon: float) -> int:
+    """End (exclusive) of the slabs over which an epoch's choices must clear the others' sets: its
+    commit window, which ends at ``t_end`` (s, the next update), and the next one (module
+    docstring); without updates (``interval`` None) the whole horizon."""
+    return slabs.index(min(t_end + (interval or 0.0), horizon) - 1e-9) + 1
+
+
 def land(ctx: Context, agent, state: AgentState, event):
     """The agent after an emergency landing order at ``event.at``: its goal becomes the ground
     point below it, its deadline ``at + within``; descending, it flies no faster than its climb
@@ -158,7 +165,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         for s in states.values():
             s.time = t_u
         commit_end_slab = ctx.slabs.index(t_end - 1e-9) + 1
-        lookahead_end_slab = ctx.slabs.index(min(t_end + (interval or 0.0), horizon) - 1e-9) + 1
+        lookahead_end_slab = hard_end_slab(ctx.slabs, t_end, interval, horizon)
         # the near future whose prediction sets steer the fields: commit window and the next one
         look = options.risk_lookahead or max(2 * (interval or horizon), 0.25 * horizon)
         risk_end_slab = min(ctx.slabs.index(t_u + look - 1e-9) + 1, ctx.slabs.count)
@@ -250,6 +257,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             if new_own.size and flyable(a, new_own):
                 shared[a.id], own[a.id] = new_shared, new_own
                 continued.discard(a.id)
+                ctx.steering["adopted"] = ctx.steering.get("adopted", 0) + 1
 
         def flyable(a, fam):
             clear = np.zeros((fam.size, ctx.slabs.count, fam.vertices.shape[1]), bool)

@@ -28,8 +28,10 @@ def priority_order(scenario: Scenario, order=None) -> list:
 
 
 def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progress=None, order=None,
-         engine=None) -> PlanResult:
-    """Plan agents one by one in priority order; ``engine`` computes the (map-only) families."""
+         engine=None, method: str = "sequential") -> PlanResult:
+    """Plan agents one by one in priority order; ``engine`` computes the (map-only) families.
+    ``method`` names the planner in the failures of the events it ignores (centralized's fallback
+    pass is reported as centralized)."""
     ctx = Context.build(scenario, options, "sequential")
     say = progress or (lambda msg: None)
     states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in scenario.agents}
@@ -58,4 +60,4 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         pieces[a.id].append((0.0, choice.arrival_time, choice))
         st.arrived, st.arrived_at = True, choice.arrival_time
         st.position = ctx.planar_point(choice.vertices[-1])
-    return assemble(ctx, "sequential", pieces, states, failures + unmodelled_events(scenario, "sequential"))
+    return assemble(ctx, "sequential", pieces, states, failures + unmodelled_events(scenario, method))
