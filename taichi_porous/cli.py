@@ -25,6 +25,10 @@ ROUND_UPDATE = click.option("--round-update", type=click.Choice(["sequential", "
                                  "(sequential), or consecutive agents whose sets are apart are steered together "
                                  "(batched), or every field sees the previous round's (simultaneous); the last two "
                                  "run a round's fields in parallel on --engine processes or ray.")
+ROUNDS = click.option("--rounds", type=click.IntRange(1, 20), default=None,
+                      help="Decentralized family rounds per planning epoch: the first from the map alone, each "
+                           "later one steers the fields by the others' prediction sets (default: 3 without "
+                           "updates, 2 with them).")
 FIELD_COARSEN = click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
                              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): "
                                   "~N^3 x fewer unknowns; streamlines and paths still avoid the scenario grid's solid.")
@@ -156,13 +160,14 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
 
 
 def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None,
-                     field_coarsen=1, slab_count=None, round_update="sequential"):
+                     field_coarsen=1, slab_count=None, round_update="sequential", rounds=None):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
     return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate, coarsen=field_coarsen),
                           update_interval=update_interval, slab_count=slab_count,
-                          family_slack=slack, inspect=inspect, yield_to=yield_to, round_update=round_update)
+                          family_slack=slack, inspect=inspect, yield_to=yield_to, round_update=round_update,
+                          rounds=rounds)
 
 
 def _slab_count(s, slab_seconds):
@@ -280,12 +285,13 @@ def _summary(plan, report) -> str:
 @FIELD_COARSEN
 @SLAB_SECONDS
 @ROUND_UPDATE
+@ROUNDS
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
 def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, yield_to,
          rrd_path, png_path, data_dir, max_memory, basis_path, engine_name, address, workers, field_coarsen,
-         slab_seconds, round_update, quiet, arch, precision):
+         slab_seconds, round_update, rounds, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
     from . import resources
 
@@ -311,7 +317,7 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     order = priority_order.split(",") if priority_order else None
     options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
                                yield_to=yield_to, surrogate=basis, field_coarsen=field_coarsen,
-                               slab_count=slab_count, round_update=round_update)
+                               slab_count=slab_count, round_update=round_update, rounds=rounds)
     engine = _engine(engine_name, address, workers, method)
     try:
         p, report, inspection = run_plan(s, method, options, progress, order, engine)
@@ -477,14 +483,16 @@ def bench_trace(seeds, as_json, arch):
               help="Plans per process; the last is reported, the first's wall time apart (first calls of Taichi).")
 @FIELD_COARSEN
 @ROUND_UPDATE
+@ROUNDS
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, round_update, as_json, arch):
+def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, round_update, rounds, as_json, arch):
     """Decentralized planning on a random 128x128x32 city: time per phase and peak memory per N."""
     from .bench import plan as bench_plan_mod
 
     _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, engines=_engines(engines),
-                                        repeats=repeats, field_coarsen=field_coarsen, round_update=round_update),
+                                        repeats=repeats, field_coarsen=field_coarsen, round_update=round_update,
+                                        rounds=rounds),
                      as_json)
 
 
@@ -496,15 +504,18 @@ def bench_plan(agents, seed, update_interval, engines, repeats, field_coarsen, r
 @FIELD_COARSEN
 @SLAB_SECONDS
 @ROUND_UPDATE
+@ROUNDS
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_scale(agents, seed, update_interval, engines, field_coarsen, slab_seconds, round_update, as_json, arch):
+def bench_scale(agents, seed, update_interval, engines, field_coarsen, slab_seconds, round_update, rounds, as_json,
+                arch):
     """Decentralized planning with updates on a random 128x128x16 city of 2 km: time, memory, growth."""
     from .bench import plan as bench_plan_mod
 
     city = dict(bench_plan_mod.SCALE_CITY, slab_seconds=slab_seconds)
     _print_plan_rows(bench_plan_mod.run(_counts(agents), seed, update_interval, arch, city,
-                                        _engines(engines), field_coarsen=field_coarsen, round_update=round_update),
+                                        _engines(engines), field_coarsen=field_coarsen, round_update=round_update,
+                                        rounds=rounds),
                      as_json)
 
 

@@ -42,7 +42,7 @@ def city_for(agents: int, city: dict) -> tuple[dict, float | None]:
 
 
 def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repeats, field_coarsen, round_update,
-         out) -> None:
+         rounds, out) -> None:
     from .. import runtime, scenario
     from ..children import exit_with_parent
     from ..cli import _planner_options, _slab_count, run_plan
@@ -58,8 +58,10 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
         args, slab_seconds = city_for(agents, city)
         s = scenario.from_dict(random_city(agents, seed, **args))
         options = _planner_options(32, update_interval, 0.1, field_coarsen=field_coarsen,
-                                   slab_count=_slab_count(s, slab_seconds), round_update=round_update)
+                                   slab_count=_slab_count(s, slab_seconds), round_update=round_update,
+                                   rounds=rounds)
         row["departure_window"] = args["departure_window"]
+        row["rounds"] = options.family_rounds
         if engine_name != "local":
             engine.start()  # Ray and its workers, timed apart from planning
             row["engine_start_seconds"] = time.perf_counter() - t0
@@ -96,7 +98,7 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
 
 
 def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None, engines=("local",),
-        repeats: int = 1, field_coarsen: int = 1, round_update: str = "sequential") -> dict:
+        repeats: int = 1, field_coarsen: int = 1, round_update: str = "sequential", rounds=None) -> dict:
     """One row per (N, engine), each in a fresh spawned process that plans ``repeats`` times and
     reports the last (with ``first_wall_seconds`` when repeats > 1); with two engines, the ratio of
     each N's wall time to the first engine's."""
@@ -107,7 +109,7 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
         for name in engines:
             q = ctx.Queue()
             p = ctx.Process(target=_one, args=(n, seed, update_interval, arch, city, name, repeats, field_coarsen,
-                                               round_update, q))
+                                               round_update, rounds, q))
             p.start()
             while True:  # a child that dies (killed, out of memory) must not leave us waiting
                 try:
@@ -121,7 +123,8 @@ def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=N
                         raise RuntimeError(f"bench process for {n} agents died (exit code {p.exitcode})") from None
             p.join()
     out = {"grid": list(city["cells"]), "size_m": list(city["size"]), "update_interval": update_interval,
-           "repeats": repeats, "field_coarsen": field_coarsen, "round_update": round_update, "rows": rows}
+           "repeats": repeats, "field_coarsen": field_coarsen, "round_update": round_update,
+           "rounds": rounds, "rows": rows}
     base = [r for r in rows if r["engine"] == engines[0] and r["status"] != "error"]  # an error row times nothing
     if len(base) >= 2:
         x = np.log([r["agents"] for r in base])

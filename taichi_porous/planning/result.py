@@ -76,7 +76,8 @@ def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> Pl
         "compute_seconds": float(sum(ctx.timer.seconds.values())),
         "phases": {k: round(v, 4) for k, v in ctx.timer.seconds.items()},
         "solver": {"solves": len(ctx.solver_iterations),
-                   "iterations": int(max(ctx.solver_iterations, default=0)),
+                   "iterations": int(max(ctx.solver_iterations, default=0)),  # the most of one solve
+                   "total_iterations": int(sum(ctx.solver_iterations)),
                    "residual": float(max(ctx.solver_residuals, default=0.0))},
         "slabs": ctx.slabs.count, "slab_seconds": ctx.slabs.duration,
         "prediction_radius": ctx.radius,
