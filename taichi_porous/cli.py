@@ -25,10 +25,9 @@ ROUND_UPDATE = click.option("--round-update", type=click.Choice(["sequential", "
                                  "(sequential), or consecutive agents whose sets are apart are steered together "
                                  "(batched), or every field sees the previous round's (simultaneous); the last two "
                                  "run a round's fields in parallel on --engine processes or ray.")
-ROUNDS = click.option("--rounds", type=click.IntRange(1, 20), default=None,
+ROUNDS = click.option("--rounds", type=click.IntRange(1, 20), default=3, show_default=True,
                       help="Decentralized family rounds per planning epoch: the first from the map alone, each "
-                           "later one steers the fields by the others' prediction sets (default: 3 without "
-                           "updates, 2 with them).")
+                           "later one steers the fields by the others' prediction sets.")
 FIELD_COARSEN = click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
                              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): "
                                   "~N^3 x fewer unknowns; streamlines and paths still avoid the scenario grid's solid.")
@@ -160,7 +159,7 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
 
 
 def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None,
-                     field_coarsen=1, slab_count=None, round_update="sequential", rounds=None):
+                     field_coarsen=1, slab_count=None, round_update="sequential", rounds=3):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 

@@ -142,7 +142,7 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
 
     # occupancy: count int16 + scratch u8 on device; decentralized risk: fraction + clipped copy
     occupancy = 3 * k * n
-    if method == "decentralized" and options.family_rounds > 1:
+    if method == "decentralized" and options.rounds > 1:
         occupancy += 2 * 4 * n
     if options.inspect:
         occupancy += 2 * k * n  # scratch_numpy: u8 copy + bool

@@ -12,7 +12,6 @@ from taichi_porous import scenario, verify
 from taichi_porous.cli import _planner_options, run_plan
 from taichi_porous.io import plan as plan_io
 from taichi_porous.planning import centralized, decentralized
-from taichi_porous.planning.single import PlannerOptions
 
 from conftest import SCENARIOS
 
@@ -136,13 +135,11 @@ def _pair(crossing: bool):
                     "goal": [1.6, -1.5 if not crossing else 0.0, 0], **agent}, {"id": "b", **b, **agent}]})
 
 
-def test_family_rounds_default_to_three_without_updates_and_two_with_them():
-    assert PlannerOptions().family_rounds == 3
-    assert PlannerOptions(update_interval=5.0).family_rounds == 2
-    assert PlannerOptions(update_interval=5.0, rounds=4).family_rounds == 4
-    # with updates: one steering test per moving agent and epoch, half those of three rounds
-    two, report, _ = run_plan(_pair(False), "decentralized", _planner_options(64, 1.0, 0.1), None)
-    three, _, _ = run_plan(_pair(False), "decentralized", _planner_options(64, 1.0, 0.1, rounds=3), None)
+def test_each_round_with_updates_tests_every_moving_agent_once_per_epoch():
+    """--rounds 2 against the default 3 on two agents far apart: no field steered, half the
+    steering tests, the same plan."""
+    two, report, _ = run_plan(_pair(False), "decentralized", _planner_options(64, 1.0, 0.1, rounds=2), None)
+    three, _, _ = run_plan(_pair(False), "decentralized", _planner_options(64, 1.0, 0.1), None)
     assert two.status == "solved" and report.ok
     assert two.metrics["steering"]["steered"] == three.metrics["steering"]["steered"] == 0
     assert 2 * two.metrics["steering"]["kept"] == three.metrics["steering"]["kept"] > 0
@@ -156,7 +153,7 @@ def test_decentralized_rounds_steer_only_agents_without_a_clear_profile():
     options = _planner_options(64, None, 0.1)
     far, report, _ = run_plan(_pair(False), "decentralized", options, None)
     assert far.status == "solved" and report.ok
-    assert far.metrics["steering"] == {"steered": 0, "kept": 2 * (options.family_rounds - 1)}
+    assert far.metrics["steering"] == {"steered": 0, "kept": 2 * (options.rounds - 1)}
     assert far.metrics["solver"]["solves"] == 2
     cross, report, _ = run_plan(_pair(True), "decentralized", options, None)
     assert cross.metrics["steering"]["steered"] >= 1

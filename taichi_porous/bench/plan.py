@@ -61,7 +61,7 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
                                    slab_count=_slab_count(s, slab_seconds), round_update=round_update,
                                    rounds=rounds)
         row["departure_window"] = args["departure_window"]
-        row["rounds"] = options.family_rounds
+        row["rounds"] = options.rounds
         if engine_name != "local":
             engine.start()  # Ray and its workers, timed apart from planning
             row["engine_start_seconds"] = time.perf_counter() - t0
@@ -98,7 +98,7 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
 
 
 def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None, engines=("local",),
-        repeats: int = 1, field_coarsen: int = 1, round_update: str = "sequential", rounds=None) -> dict:
+        repeats: int = 1, field_coarsen: int = 1, round_update: str = "sequential", rounds: int = 3) -> dict:
     """One row per (N, engine), each in a fresh spawned process that plans ``repeats`` times and
     reports the last (with ``first_wall_seconds`` when repeats > 1); with two engines, the ratio of
     each N's wall time to the first engine's."""

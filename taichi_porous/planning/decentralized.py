@@ -308,7 +308,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             flush()
 
         moving = [a for a in active if not states[a.id].arrived]
-        for r in range(1, max(1, options.family_rounds)):
+        for r in range(1, max(1, options.rounds)):
             if options.round_update == "simultaneous":
                 new = {}
                 with ctx.timer.phase("aggregation"):

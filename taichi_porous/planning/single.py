@@ -28,9 +28,11 @@ class PlannerOptions:
     max_candidates: int = 24
     slab_count: int | None = None  # target number of time slabs over the horizon (None: prediction.slab_target)
     update_interval: float | None = None  # s; None: one prediction-set computation at t = 0
-    # family rounds: from round 2 on, each field is steered by the others' current sets. None: 3
-    # without updates, 2 with them (``family_rounds``)
-    rounds: int | None = None
+    # family rounds per planning epoch: from round 2 on, each field is steered by the others'
+    # current sets. With updates 2 rounds cost ~0.74 of the time of 3 and landed about as many agents
+    # on the 100-agent bench scale city (588 against 598 over seeds 0-7), but at 300 agents (seed 0)
+    # an agent in the air was left covered at t = 120 s and planning stopped (38 arrived, against 147)
+    rounds: int = 3
     # "sequential": a round's fields see the sets already replaced in it (Gauss-Seidel, in agent
     # order); "simultaneous": every field of a round sees the previous round's (Jacobi: independent,
     # so an engine runs them in parallel); "batched": sequential, except that consecutive steered
@@ -50,18 +52,6 @@ class PlannerOptions:
     # by 1e3 and the source moves, so the residual is as large), while the driver holds one
     # potential per agent and the engines ship it both ways with every task
     warm_start: bool = False
-
-    @property
-    def family_rounds(self) -> int:
-        """Family rounds per planning epoch: ``rounds``, by default 3 without updates and 2 with
-        them. With updates every epoch steers the fields again from the sets rebuilt there, so a
-        second steering round within an epoch costs a third more time for about as many arrivals
-        (seeds 0-7 of the 100-agent ``bench scale`` city: 598 with 3 rounds, 588 with 2, per-seed
-        differences -9 to +7); without updates the choice is final, and the third round lands
-        more agents (seeds 0-2 of the ``bench plan`` city: 175 against 155)."""
-        if self.rounds is not None:
-            return self.rounds
-        return 2 if self.update_interval else 3
 
 
 @dataclass
