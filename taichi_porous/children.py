@@ -11,26 +11,21 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import threading
-import time
-
-POLL_SECONDS = 0.5
 
 
-def exit_with_parent(poll_seconds: float = POLL_SECONDS) -> None:
+def exit_with_parent() -> None:
     """In a process started by ``multiprocessing``: end it (``os._exit(1)``, no cleanup: the parent
-    that would read its results is gone) within ``poll_seconds`` of its parent's death. A daemon
-    thread watches ``os.getppid()``, which changes when an orphan is re-parented; it makes no
-    Taichi call. Does nothing in a process ``multiprocessing`` did not start."""
+    that would read its results is gone) once its parent has died. A daemon thread waits on the
+    parent's sentinel (``multiprocessing.parent_process().join()``, which returns when the parent's
+    end of the start-up pipe closes: at its death, whatever the start method), so the child ends
+    as soon as that thread next holds the GIL; it makes no Taichi call. Does nothing in a process
+    ``multiprocessing`` did not start."""
     parent = mp.parent_process()
     if parent is None:
         return
-    pid = parent.pid
 
     def watch() -> None:
-        while os.getppid() == pid:
-            time.sleep(poll_seconds)
+        parent.join()
         os._exit(1)
 
-    if os.getppid() != pid:  # the parent died before we got here
-        os._exit(1)
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()

@@ -297,8 +297,8 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     s = _load(scenario_path, data_dir)
     budget = resources.parse_size(max_memory) if max_memory else None
     slab_count = _slab_count(s, slab_seconds)
-    resources.check(s, _planner_options(seeds, update_interval, family_slack, slab_count=slab_count), budget,
-                    method=method)
+    resources.check(s, _planner_options(seeds, update_interval, family_slack, slab_count=slab_count, rounds=rounds),
+                    budget, method=method)
     _init(arch, precision)
     from .io import export
     from .io import plan as plan_io

@@ -4,13 +4,14 @@ machine (``process_engine.ProcessEngine``) or on Ray workers (``RayEngine``).
 Guarantee: an engine changes where an agent's candidate family is computed, never what it is. A
 family is a deterministic function of (scenario, options, agent, state, risk field, warm start),
 every engine evaluates it with the same function (``planning.single.shared_family``), and the warm
-start travels with the task and comes back with the result, so the planner sees the same families
-with either engine, up to the order of the solver's floating-point sums.
+start (with ``PlannerOptions.warm_start``) travels with the task and comes back with the result, so
+the planner sees the same families with either engine, up to the order of the solver's
+floating-point sums.
 
 Ray workers are separate processes that the raylet starts (never forked from a process that ran
 ``ti.init``); each calls ``runtime.init`` itself, with ``threads_per_worker`` CPU threads. The map,
 the solid mask and the options go to every worker once, through the object store; a task carries
-one agent, its state, its risk field (float32 (nx, ny, nz), or None) and its warm starts.
+one agent, its state, its risk field (float32 (nx, ny, nz), or None) and its warm starts, if on.
 """
 from __future__ import annotations
 

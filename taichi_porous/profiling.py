@@ -228,7 +228,10 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
     if options.update_interval:  # as the planner's first epoch: hard over the commit window and the next
         step = scenario.time_step
         interval = max(step, round(options.update_interval / step) * step)
-        end = min(end, hard_end_slab(ctx.slabs, min(interval, scenario.horizon), interval, scenario.horizon))
+        # the window ends at the first update or event (an event is an update for everyone)
+        t_end = min([interval, scenario.horizon] + [round(ev.at / step) * step for ev in scenario.events
+                                                    if round(ev.at / step) * step > 1e-9])
+        end = min(end, hard_end_slab(ctx.slabs, t_end, interval, scenario.horizon))
     with ctx.timer.phase("prediction_sets"):
         # the scratch is empty and the agent is not in the count
         forbidden = forbidden_for(ctx, own, slabs=(first, end))

@@ -15,7 +15,7 @@ occupancy      count grid (int16) + scratch (uint8) over slabs x cells; the dece
 streamlines    per cached tracer: padded 3-vector velocity, solid; per call the points written
 families       candidate families (candidates x vertices x 3 float64) kept per agent, their
                build transients, forbidden (candidates x slabs x vertices) and the speed search;
-               each agent's last potential (float32, the next solve's warm start)
+               with ``warm_start``, each agent's last potential (float32, the next solve's start)
 verification   the plan as JSON and Python lists, and the verifier's arrays (per agent and sample)
 total          the sum
 =============  ==================================================================================

@@ -24,9 +24,11 @@ def remote(request):
     e.close()
 
 
-@pytest.mark.parametrize("round_update", ["sequential", "simultaneous"])
-def test_an_engine_gives_the_local_plan_decentralized(remote, city3d, round_update):
-    options = replace(_planner_options(32, None, 0.1), round_update=round_update)
+@pytest.mark.parametrize("round_update, warm_start", [("sequential", False), ("simultaneous", False),
+                                                      ("simultaneous", True)])
+def test_an_engine_gives_the_local_plan_decentralized(remote, city3d, round_update, warm_start):
+    """With warm starts on, they travel with every task of a simultaneous round and come back."""
+    options = replace(_planner_options(32, None, 0.1), round_update=round_update, warm_start=warm_start)
     local = decentralized.plan(city3d, options)
     far = decentralized.plan(city3d, options, engine=remote)
     assert_same_plan(local.plan, far.plan)

@@ -153,7 +153,7 @@ def test_decentralized_rounds_steer_only_agents_without_a_clear_profile():
     options = _planner_options(64, None, 0.1)
     far, report, _ = run_plan(_pair(False), "decentralized", options, None)
     assert far.status == "solved" and report.ok
-    assert far.metrics["steering"] == {"steered": 0, "kept": 2 * (options.rounds - 1)}
+    assert far.metrics["steering"] == {"steered": 0, "kept": 2 * (options.rounds - 1), "adopted": 0}
     assert far.metrics["solver"]["solves"] == 2
     cross, report, _ = run_plan(_pair(True), "decentralized", options, None)
     assert cross.metrics["steering"]["steered"] >= 1

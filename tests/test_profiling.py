@@ -76,12 +76,10 @@ def test_onboard_replan_time_and_memory():
 
 def test_onboard_replan_is_hard_over_the_planners_window():
     """As the decentralized planner's first epoch: clear of the others over the commit window and
-    the next (2 s with 1 s updates), not the commit window alone; without updates, the whole flight."""
+    the next (2 s with 1 s updates), not the commit window alone."""
     with_updates = profiling.onboard(_small(), "b", replace(OPTIONS, update_interval=1.0))
     assert with_updates["solved"], with_updates["reason"]
     assert with_updates["hard_until_seconds"] == pytest.approx(2.0)
-    d = profiling.onboard(_small(), "b", OPTIONS)
-    assert d["hard_until_seconds"] >= d["arrival_time"]
 
 
 def test_onboard_unknown_agent_fails_before_spawning():

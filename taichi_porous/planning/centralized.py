@@ -109,7 +109,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             break
     if not history or history[-1] != 0:  # no sweep allowed (max_sweeps 0), or conflicts left
         order = stuck_ids + [a.id for a in priority_order(scenario) if a.id not in stuck_ids]
-        say(f"centralized: {max_sweeps} sweeps left conflicts; priority pass {','.join(order)}")
+        say(f"centralized: {f'{max_sweeps} sweeps left conflicts' if max_sweeps else 'no sweep allowed'}; "
+            f"priority pass {','.join(order)}")
         fallback = priority_plan(scenario, options, progress, order=order, engine=engine, method="centralized")
         sweeps = stuck or {"agent": "*", "time": 0.0, "reason": f"conflicts remain after {max_sweeps} sweeps"
                                                      if max_sweeps else "no sweep allowed"}

@@ -257,7 +257,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             if new_own.size and flyable(a, new_own):
                 shared[a.id], own[a.id] = new_shared, new_own
                 continued.discard(a.id)
-                ctx.steering["adopted"] = ctx.steering.get("adopted", 0) + 1
+                ctx.steering["adopted"] += 1
 
         def flyable(a, fam):
             clear = np.zeros((fam.size, ctx.slabs.count, fam.vertices.shape[1]), bool)

@@ -29,7 +29,7 @@ class PlannerOptions:
     slab_count: int | None = None  # target number of time slabs over the horizon (None: prediction.slab_target)
     update_interval: float | None = None  # s; None: one prediction-set computation at t = 0
     # family rounds per planning epoch: from round 2 on, each field is steered by the others'
-    # current sets. With updates 2 rounds cost ~0.74 of the time of 3 and landed about as many agents
+    # current sets. With updates 2 rounds took 0.68-0.73 of the time of 3 and landed about as many agents
     # on the 100-agent bench scale city (588 against 598 over seeds 0-7), but at 300 agents (seed 0)
     # an agent in the air was left covered at t = 120 s and planning stopped (38 arrived, against 147)
     rounds: int = 3
@@ -48,10 +48,10 @@ class PlannerOptions:
     yield_to: str = "priority"
     # each solve starts from the agent's previous potential (rounds, updates): a function of
     # shared information like everything else, and the same solution to the solver's tolerance.
-    # Off by default: MGPCG needs as many iterations from it as from zero (the risk changes kappa
-    # by 1e3 and the source moves, so the residual is as large), while the driver holds one
-    # potential per agent and the engines ship it both ways with every task
-    warm_start: bool = False
+    # MGPCG needs as many iterations from it as from zero (the risk changes kappa by 1e3 and the
+    # source moves), but turning it off gives other plans, and on the 1000-agent bench scale city
+    # (seed 0) that plan stopped at t = 150 s (an agent in the air left covered): README, Solver notes
+    warm_start: bool = True
 
 
 @dataclass
@@ -110,7 +110,7 @@ class Context:
     solver_iterations: list = field(default_factory=list)
     solver_residuals: list = field(default_factory=list)
     # family rounds: fields re-solved against the others' sets, and families kept (clear of them)
-    steering: dict = field(default_factory=lambda: {"steered": 0, "kept": 0})
+    steering: dict = field(default_factory=lambda: {"steered": 0, "kept": 0, "adopted": 0})
     warm_starts: dict = field(default_factory=dict)  # (agent id, goal index) -> float32 last potential
     components: np.ndarray | None = None  # int labels of the free cells' connected components (lazy)
 
