@@ -328,6 +328,25 @@ def test_same_answer_twice_in_separate_processes(tmp_path):
     assert dec["status"] == "solved" and all(x["length"] > 0 for x in dec["agents"])
 
 
+@pytest.mark.parametrize("args, key", [
+    (["plan", "scenarios/paper-fig6.toml", "--out", "x.json", "--rounds", "0"], "'--rounds': 0"),
+    (["bench", "scale", "--rounds", "abc"], "'--rounds': 'abc'"),
+    (["bench", "solve", "--serial-n", "-1"], "'--serial-n': -1"),
+    (["plan", "scenarios/paper-fig6.toml", "--no-such-flag"], "'--no-such-flag'"),
+    (["plan"], "'SCENARIO'"),
+    (["no-such-command"], "'no-such-command'"),
+])
+def test_a_bad_command_line_is_one_line_and_exit_2(args, key, tmp_path, monkeypatch):
+    """click's own checks (ranges, types, unknown options, missing arguments) print its usage and a
+    hint before the error; the CLI makes them one line naming the option and the value."""
+    monkeypatch.chdir(REPO)
+    r = invoke(*[str(tmp_path / a) if a == "x.json" else a for a in args])
+    assert r.exit_code == 2, (r.output, r.exception)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: <command line>: ") and key in lines[0], r.stderr
+    assert "Traceback" not in r.output and not (tmp_path / "x.json").exists()
+
+
 # ----------------------------------------------------------------------------- no code from input
 def test_mesh_path_outside_the_scenario_folder_is_refused(tmp_path):
     """A mesh path that escapes the scenario's folder (by ``..`` or by a symlink) is bad input:
