@@ -205,7 +205,7 @@ def profile(scenario, method: str = "decentralized", options=None, onboard_agent
 # ------------------------------------------------------------------------------------ onboard
 def _onboard_once(scenario, agent_id: str, options) -> dict:
     """Replan ``agent_id`` at t = 0 from shared information only (module docstring)."""
-    from .planning.decentralized import hard_end_slab
+    from .planning.decentralized import epoch_times, hard_end_slab
     from .planning.single import AgentState, Context, choose, flight_slabs, forbidden_for, mark, shared_family
 
     t0 = time.perf_counter()
@@ -226,11 +226,8 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
     _, own = shared_family(ctx, me, state[me.id])
     first, end = flight_slabs(ctx, me, state[me.id])
     if options.update_interval:  # as the planner's first epoch: hard over the commit window and the next
-        step = scenario.time_step
-        interval = max(step, round(options.update_interval / step) * step)
-        # the window ends at the first update or event (an event is an update for everyone)
-        t_end = min([interval, scenario.horizon] + [round(ev.at / step) * step for ev in scenario.events
-                                                    if round(ev.at / step) * step > 1e-9])
+        interval, epochs = epoch_times(scenario, options.update_interval)
+        t_end = epochs[1] if len(epochs) > 1 else scenario.horizon  # the next update or event
         end = min(end, hard_end_slab(ctx.slabs, t_end, interval, scenario.horizon))
     with ctx.timer.phase("prediction_sets"):
         # the scratch is empty and the agent is not in the count

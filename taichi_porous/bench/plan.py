@@ -61,7 +61,6 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
                                    slab_count=_slab_count(s, slab_seconds), round_update=round_update,
                                    rounds=rounds)
         row["departure_window"] = args["departure_window"]
-        row["rounds"] = options.rounds
         if engine_name != "local":
             engine.start()  # Ray and its workers, timed apart from planning
             row["engine_start_seconds"] = time.perf_counter() - t0

@@ -109,11 +109,10 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             break
     if not history or history[-1] != 0:  # no sweep allowed (max_sweeps 0), or conflicts left
         order = stuck_ids + [a.id for a in priority_order(scenario) if a.id not in stuck_ids]
-        say(f"centralized: {f'{max_sweeps} sweeps left conflicts' if max_sweeps else 'no sweep allowed'}; "
-            f"priority pass {','.join(order)}")
+        why = f"conflicts remain after {max_sweeps} sweeps" if max_sweeps else "no sweep allowed"
+        say(f"centralized: {why}; priority pass {','.join(order)}")
         fallback = priority_plan(scenario, options, progress, order=order, engine=engine, method="centralized")
-        sweeps = stuck or {"agent": "*", "time": 0.0, "reason": f"conflicts remain after {max_sweeps} sweeps"
-                                                     if max_sweeps else "no sweep allowed"}
+        sweeps = stuck or {"agent": "*", "time": 0.0, "reason": why}
         plan = replace(fallback.plan, method="centralized",
                        failures=tuple(fallback.plan.failures) + ((sweeps,) if fallback.plan.failures else ()),
                        metrics={**fallback.plan.metrics, "conflicts_per_sweep": history,

@@ -93,6 +93,17 @@ def _mark_kept(ctx, held, t_u: float) -> None:
             ctx.occupancy.clear_scratch()
 
 
+def epoch_times(scenario: Scenario, update_interval) -> tuple[float | None, list]:
+    """(update interval rounded to the time step (s), or None without updates; the planning
+    epochs' start times (s), from 0): every update, and every event, which is an information
+    update for everyone (every agent replans from its state then)."""
+    step, horizon = scenario.time_step, scenario.horizon
+    interval = max(step, round(update_interval / step) * step) if update_interval else None
+    regular = list(np.arange(0.0, horizon, interval)) if interval else [0.0]
+    event_times = sorted({round(ev.at / step) * step for ev in scenario.events if ev.at < horizon})
+    return interval, sorted({round(t, 9) for t in regular + event_times})
+
+
 def hard_end_slab(slabs, t_end: float, interval, horizon: float) -> int:
     """End (exclusive) of the slabs over which an epoch's choices must clear the others' sets: its
     commit window, which ends at ``t_end`` (s, the next update), and the next one (module
@@ -137,11 +148,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     agents = list(scenario.agents)
     step = scenario.time_step
     horizon = scenario.horizon
-    interval = max(step, round(options.update_interval / step) * step) if options.update_interval else None
-    regular = list(np.arange(0.0, horizon, interval)) if interval else [0.0]
-    # an event is an information update for everyone: every agent replans from its state then
-    event_times = sorted({round(ev.at / step) * step for ev in scenario.events if ev.at < horizon})
-    epochs = sorted({round(t, 9) for t in regular + event_times})
+    interval, epochs = epoch_times(scenario, options.update_interval)
     states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in agents}
     pieces: dict[str, list] = {a.id: [] for a in agents}
     failures: list[dict] = []  # agents in the air without a plan: planning stops at the first
