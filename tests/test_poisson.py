@@ -131,22 +131,48 @@ def test_odd_sizes_and_warm_start():
     assert poisson.solver_for(grid) is solver
 
 
-@pytest.mark.parametrize("ratio", [1.0, 2.9, 3.5, 8.0])
-def test_flat_cells_converge_and_agree_with_spsolve(ratio):
-    """Cells ``ratio`` times wider than tall (a city over kilometres with few layers): halving
-    every axis made the cycle diverge at 4; semi-coarsening keeps MGPCG and MG convergent."""
-    rng = np.random.default_rng(3)
+def _flat_cells(ratio: float, rng):
+    """(grid, kappa, dirichlet, spsolve's u) on 32 x 32 x 8 cells ``ratio`` times wider than tall,
+    15 % of them solid (kappa 1e-4), the rest log-normal."""
     grid = Grid((0.0, 0.0, 0.0), (ratio, ratio, 1.0), (32, 32, 8))
     kappa = np.where(rng.random(grid.shape) < 0.15, 1e-4, 1.0) * np.exp(0.3 * rng.normal(size=grid.shape))
     dirichlet = np.zeros(grid.shape, np.int8)
     dirichlet[2:4, 2:4, 3:5] = 1
     dirichlet[-4:-2, -4:-2, 3:5] = 2
     kappa[dirichlet != 0] = 1.0
-    u_ref = ref.spsolve(ref.assemble_dirichlet(grid, kappa, dirichlet))
+    return grid, kappa, dirichlet, ref.spsolve(ref.assemble_dirichlet(grid, kappa, dirichlet))
+
+
+@pytest.mark.parametrize("ratio", [1.0, 2.9, 3.5, 8.0])
+def test_flat_cells_converge_and_agree_with_spsolve(ratio):
+    """Cells ``ratio`` times wider than tall (a city over kilometres with few layers): halving
+    every axis made the cycle diverge at 4; semi-coarsening keeps MGPCG and MG convergent."""
+    grid, kappa, dirichlet, u_ref = _flat_cells(ratio, np.random.default_rng(3))
     for method in ("mgpcg", "mg"):
         res = poisson.solver_for(grid).solve(kappa, dirichlet, method=method, tol=1e-7)
         assert res.iterations <= (20 if method == "mgpcg" else 40), (method, res.iterations)
         assert np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-5
+
+
+def test_line_relaxation_beats_the_point_smoother_on_flat_cells(monkeypatch):
+    """The 3D default smooths whole z rows (zebra line Gauss-Seidel): on cells 2, 4 and 8 times
+    wider than tall, with solid, its MGPCG needs fewer iterations than the point smoother's and
+    both agree with an independent assembly; on cubes it needs no more."""
+    rng = np.random.default_rng(5)
+    problems = [(ratio, *_flat_cells(ratio, rng)) for ratio in (1.0, 2.0, 4.0, 8.0)]
+    iterations = {}
+    for line in (True, False):
+        monkeypatch.setattr(multigrid, "LINE_RELAXATION", line)
+        monkeypatch.setattr(poisson, "_WORKSPACES", {})  # a fresh workspace compiles its smoother
+        for ratio, grid, kappa, dirichlet, u_ref in problems:
+            res = poisson.PoissonSolver(grid).solve(kappa, dirichlet, method="mgpcg", tol=1e-7)
+            assert poisson._workspace(3, 1).mg.line == line
+            assert res.relres <= 1e-7
+            assert np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-6
+            iterations[line, ratio] = res.iterations
+    assert iterations[True, 1.0] <= iterations[False, 1.0], iterations
+    for ratio in (2.0, 4.0, 8.0):
+        assert iterations[True, ratio] < iterations[False, ratio], iterations
 
 
 @pytest.mark.parametrize("planar", [False, True])

@@ -28,9 +28,15 @@ the V-cycle's rate degrade with depth, so the default is the W-cycle (``gamma = 
 costs barely more (each coarser level has 1/8 of the cells) and converges independently of the
 grid size; levels under ``w_min_cells`` are visited once (V), which saves kernel launches and does
 not change the iteration counts. The smoother is red-black Gauss-Seidel (``nu`` sweeps red-then-
-black before the coarse correction, black-then-red after it); the coarsest level (at most 4 cells
-per axis) gets symmetric lexicographic Gauss-Seidel sweeps from zero. So the cycle is a symmetric
-operator and can precondition CG. A V-cycle is also positive definite whatever the coarse
+black before the coarse correction, black-then-red after it): in 3D of whole rows of the last axis
+(z, contiguous; zebra line relaxation: each row's tridiagonal system solved exactly, red and black
+by the (i, j) parity), in 2D of cells. City cells are flat (h_z = h_x / 2 at 64 x 64 x 16 over
+1 km x 1 km x 120 m: the vertical conductances 4x the horizontal), and a point smoother hardly damps
+errors smooth along z and rough across it; solving the rows does, and MGPCG there needs 5 iterations
+instead of 8-9 at about the same cost each (the rows' LU factors depend on the conductances alone:
+``setup`` computes them once per problem, a sweep is left a multiply-add per cell and direction).
+The coarsest level (at most 4 cells per axis) gets symmetric lexicographic Gauss-Seidel sweeps
+from zero. So the cycle is a symmetric operator and can precondition CG. A V-cycle is also positive definite whatever the coarse
 operators; a W-cycle's second visit iterates the coarse cycle, and where the rediscretised coarse
 operators over-correct past 2 (high contrasts around solid), that iteration is indefinite: the
 Poisson solver then falls back to V-cycles (plain multigrid diverges there).
@@ -59,6 +65,7 @@ _OFFSETS = {2: tuple((i, j, 0) for i in (0, 1) for j in (0, 1)),
             3: tuple((i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1))}
 
 
+LINE_RELAXATION = True  # 3D: relax whole rows of the last axis at once (see Hierarchy._line)
 ROW_LOOPS = None  # None: rows on CPU backends, cells elsewhere; True/False forces (tests)
 
 
@@ -98,7 +105,7 @@ def coarsened_axes(grid: Grid) -> tuple[int, ...]:
     only smooths along the strong (short) direction, and halving every axis then made the cycle
     diverge (h_x / h_z = 4; 2.9 still converges, tested); halving the short axes first until the
     cells are near cubes keeps it convergent (semi-coarsening). Below the ratio every axis is
-    halved: on a 2:1 city grid semi-coarsening took 4 MGPCG iterations instead of 9 but no less
+    halved: on a 2:1 city grid semi-coarsening took 4 MGPCG iterations instead of 9 (point smoother) but no less
     time (its extra level is half the fine grid)."""
     active = [a for a in range(3) if grid.shape[a] > 1]
     h_min = min(grid.spacing[a] for a in active)
@@ -212,6 +219,10 @@ class Hierarchy:
         self.c2 = make(self.real) if self.dim == 3 else None
         self.sink = make(self.real)  # conductance into Dirichlet neighbours
         self.mask = make(ti.i8)  # != 0: Dirichlet cell
+        self.line = self.dim == 3 and LINE_RELAXATION  # read when a kernel compiles
+        # the rows' LU factors (``_factor_rows``): upper off-diagonal over pivot, 1 / pivot
+        self.row_upper = make(self.real) if self.line else None
+        self.row_inverse = make(self.real) if self.line else None
         # level geometries live in a field: a vector kernel argument costs ~50 us per launch
         self.geoms = GEOM.field()
         builder.dense(ti.i, self.MAX_LEVELS).place(self.geoms)
@@ -232,7 +243,8 @@ class Hierarchy:
         self.fuse_whole_max_cells = FUSE_WHOLE_MAX_CELLS_CPU if cpu and info.threads <= 2 else 0
 
     def fields(self) -> list:
-        return [f for f in (self.e, self.r, self.c0, self.c1, self.c2, self.sink, self.mask) if f is not None]
+        return [f for f in (self.e, self.r, self.c0, self.c1, self.c2, self.sink, self.mask, self.row_upper, self.row_inverse)
+                if f is not None]
 
     def bind(self, levels: list) -> bool:
         """Use the storage for ``levels`` (from ``layouts``); True if that changed the binding, in
@@ -304,14 +316,78 @@ class Hierarchy:
             v = omega * self.r[c] / self.diag(c, g)
         self.e[c] = v
 
+    @ti.func
+    def _factor_row(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), unused_q):
+        # called for k = 0 only: the Thomas algorithm's elimination of the row's matrix, which
+        # depends on the conductances alone, so a sweep is left two multiply-adds per cell
+        upper = ti.cast(0, self.real)
+        for k in range(g[3]):
+            pivot = self.diag(c + k, g) - self.c2[c + k - 1] * upper  # c2 below: 0 at walls, Dirichlet faces
+            inverse = 1 / pivot
+            upper = self.c2[c + k] * inverse
+            self.row_upper[c + k] = upper
+            self.row_inverse[c + k] = inverse
+
+    @ti.kernel
+    def _factor_rows(self):
+        # every level's rows in one launch (the levels are independent once coarsened)
+        g0 = self.geoms[0]
+        for level, i, j in ti.ndrange(self.n_levels[None], g0[1], g0[2]):
+            g = self.geoms[level]
+            if i < g[1] and j < g[2]:
+                self._factor_row(ti.Vector([i, j, 0]), flat_index(g, i, j, 0), g, None, None, 0)
+
+    @ti.func
+    def _line(self, i, j, g, from_zero):
+        """Solve level g's equations of the row (i, j, :) for its cells, every other row's e held
+        (taken as 0 when ``from_zero``): forward and back substitution with the row's factors (the
+        rows' matrices are diagonally dominant, so the elimination needs no pivoting)."""
+        sx, sy, _sz = self.strides(g)
+        base = flat_index(g, i, j, 0)
+        partial = ti.cast(0, self.real)
+        for k in range(g[3]):
+            c = base + k
+            f = self.r[c]
+            if not from_zero:
+                f += self.c0[c] * self.e[c + sx] + self.c0[c - sx] * self.e[c - sx] \
+                    + self.c1[c] * self.e[c + sy] + self.c1[c - sy] * self.e[c - sy]
+            partial = (f + self.c2[c - 1] * partial) * self.row_inverse[c]
+            self.e[c] = partial
+        for t in range(g[3] - 1):
+            c = base + g[3] - 2 - t
+            self.e[c] = self.e[c] + self.row_upper[c] * self.e[c + 1]
+
+    @ti.func
+    def _line_sweep(self, g, color, from_zero):
+        """Half a zebra sweep of level g: the rows with (i + j) % 2 == color; ``from_zero``: with
+        every e taken as 0 before, the other rows zeroed."""
+        for i, j in ti.ndrange(g[1], g[2]):
+            if (i + j) % 2 == color:
+                self._line(i, j, g, from_zero)
+            elif from_zero:
+                base = flat_index(g, i, j, 0)
+                for k in range(g[3]):
+                    self.e[base + k] = 0
+
+    @ti.func
+    def half_sweep(self, g, color: ti.template(), from_zero, w):
+        """Relax the cells (point) or rows (line) of ``color`` on level g; ``from_zero``: e = 0
+        before, so this writes every cell."""
+        if ti.static(self.line):
+            self._line_sweep(g, color, from_zero)
+        elif from_zero:
+            for_cells(g, -1, self.dim, self._relax_from_zero, color, None, w)
+        else:
+            for_cells(g, color, self.dim, self._relax, None, None, w)
+
     @ti.kernel
     def _smooth(self, level: ti.i32, color: ti.template(), first: ti.template(), omega: ti.f64):
         g = self.geoms[level]
         w = ti.cast(omega, self.real)
         if ti.static(first):
-            for_cells(g, -1, self.dim, self._relax_from_zero, color, None, w)
+            self.half_sweep(g, color, True, w)
         else:
-            for_cells(g, color, self.dim, self._relax, None, None, w)
+            self.half_sweep(g, color, False, w)
 
     def sweep(self, level: int, order: str = "rb", first: bool = False) -> None:
         """One red-black sweep of level ``level`` in ``order`` ("rb" or "br"); ``first``: e = 0 before."""
@@ -378,7 +454,9 @@ class Hierarchy:
         if self.mask[c] == 0:
             for d in ti.static(_OFFSETS[self.dim]):
                 ok, f, J = self._child(I, g, gf, d)
-                if ti.static(red_only):
+                if ti.static(red_only and self.line):
+                    ok = ok and (J[0] + J[1]) % 2 == 0
+                elif ti.static(red_only):
                     ok = ok and (J[0] + J[1] + J[2]) % 2 == 0
                 if ok and self.mask[f] == 0:
                     s, diag = self.apply(self.e, f, gf)
@@ -428,11 +506,8 @@ class Hierarchy:
     @ti.func
     def _pre_smooth(self, g, nu, w, from_zero):
         for s in range(nu):
-            if s == 0 and from_zero:
-                for_cells(g, -1, self.dim, self._relax_from_zero, 0, None, w)
-            else:
-                for_cells(g, 0, self.dim, self._relax, None, None, w)
-            for_cells(g, 1, self.dim, self._relax, None, None, w)
+            self.half_sweep(g, 0, s == 0 and from_zero, w)
+            self.half_sweep(g, 1, False, w)
 
     @ti.func
     def small_cycle_body(self, top, from_zero, nu, gamma, w_min_cells, sweeps, omega, red_only: ti.template()):
@@ -468,8 +543,8 @@ class Hierarchy:
                     g = self.geoms[l]
                     for_cells(g, -1, self.dim, self._prolong_cell, None, None, self.geoms[l + 1])
                     for s in range(nu):
-                        for_cells(g, 1, self.dim, self._relax, None, None, w)
-                        for_cells(g, 0, self.dim, self._relax, None, None, w)
+                        self.half_sweep(g, 1, False, w)
+                        self.half_sweep(g, 0, False, w)
                     if l == top:
                         break
                     l -= 1
@@ -488,6 +563,8 @@ class Hierarchy:
         """Coarse conductances and masks from level 0's (call after level 0 changed)."""
         for fine in range(len(self.levels) - 1):
             self._coarsen(fine)
+        if self.line:
+            self._factor_rows()
 
     def fused(self, level: int = 0) -> bool:
         """Whether ``cycle(level)`` runs as one single-threaded launch (``small_cycle_body``)."""
@@ -524,9 +601,9 @@ class Hierarchy:
             self.sweep(level, "br")
 
     def bytes_per_sweep(self, level: int = 0) -> int:
-        """Bytes one full red-black sweep must move at least: e read and written, r, the
-        conductances and the sink read once each (each half sweep touches every cache line, so the
-        true traffic is up to twice this)."""
+        """Bytes one full sweep must move at least: e read and written, r, the conductances and
+        the sink (point) or the rows' two factors (line) read once each (each half sweep of a
+        point smoother touches every cache line, so its true traffic is up to twice this)."""
         n = self.levels[level].cells
         fb = 8 if self.real == ti.f64 else 4
-        return n * fb * (4 + self.dim)
+        return n * fb * (4 + self.dim + (1 if self.line else 0))

@@ -108,12 +108,13 @@ class _Workspace:
                 for side in ti.static((-1, 1)):
                     J = I + side * ti.Vector.unit(3, a, ti.i32)
                     if free and 0 <= J[a] < g[1 + a]:
-                        G = w[a] * harmonic(kappa[I], kappa[J])
+                        # the -a face is the -a neighbour's +a face: conductances only where stored
                         if fixed[J] != 0:
+                            G = w[a] * harmonic(kappa[I], kappa[J])
                             sink += G
                             b += G * start[J]
                         elif ti.static(side == 1):
-                            faces[a] = G
+                            faces[a] = w[a] * harmonic(kappa[I], kappa[J])
             self.mg.c0[c] = ti.cast(faces[0], self.real)
             self.mg.c1[c] = ti.cast(faces[1], self.real)
             if ti.static(self.dim == 3):
@@ -355,9 +356,10 @@ class _Workspace:
             while True:
                 done = self._pcg_serial(fresh, bnorm, tol, limit, min(PCG_STEPS, max_iter + 1 - len(history)),
                                         *self.mg.cycle_args())
-                for rel in self.pcg_history.to_numpy()[:done]:
-                    self._record(history, float(rel), "mgpcg")
-                rz, pq, broke = self.pcg_state.to_numpy()
+                # element reads: a to_numpy costs a launch and a copy of every slot (~0.3 ms each)
+                for i in range(done):
+                    self._record(history, float(self.pcg_history[i]), "mgpcg")
+                rz, pq, broke = (self.pcg_state[i] for i in range(3))
                 if broke:
                     raise SolverError(f"mgpcg breakdown: p.Ap = {pq:.3e}, r.z = {rz:.3e}", history)
                 if history[-1] <= tol or len(history) > max_iter:
