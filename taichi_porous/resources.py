@@ -97,7 +97,7 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     (``planning.single.PlannerOptions``) by ``method``; ``precision`` "f32" | "f64" (default: env
     TAICHI_POROUS_PRECISION, else f32). Pure arithmetic: nothing is allocated, Taichi is not
     initialised."""
-    from .kernels.multigrid import LINE_RELAXATION, layouts
+    from .kernels.multigrid import layouts
     from .planning.prediction import plan_slabs
 
     if method not in METHODS:
@@ -134,7 +134,7 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     padded0 = levels[0].size
     total_slots = levels[-1].offset + levels[-1].size
     coeffs = 2 if planar else 3
-    rows = 0 if planar or not LINE_RELAXATION else 2  # the line smoother's factors
+    rows = 0 if planar else 2  # the line smoother's factors (allocated in 3D)
     hierarchy = total_slots * ((3 + coeffs + rows) * r + 1)  # e, r, c0..c2, sink, rows (real) + mask (i8)
     poisson = 5 * 8 * padded0 + n * (8 + r + 1)
     z_faces = nx * ny * (2 if planar else nz + 1)

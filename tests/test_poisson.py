@@ -155,22 +155,26 @@ def test_flat_cells_converge_and_agree_with_spsolve(ratio):
 
 
 def test_line_relaxation_beats_the_point_smoother_on_flat_cells(monkeypatch):
-    """The 3D default smooths whole z rows (zebra line Gauss-Seidel): on cells 2, 4 and 8 times
-    wider than tall, with solid, its MGPCG needs fewer iterations than the point smoother's and
-    both agree with an independent assembly; on cubes it needs no more."""
+    """Levels of flat cells smooth whole z rows (zebra line Gauss-Seidel): on cells 2, 4 and 8
+    times wider than tall, with solid, MGPCG needs fewer iterations than with the point smoother,
+    and both agree with an independent assembly. At 8:1 semi-coarsening makes the coarse levels
+    cubes, smoothed by cells: one hierarchy mixes both. Cubes keep the point smoother."""
     rng = np.random.default_rng(5)
     problems = [(ratio, *_flat_cells(ratio, rng)) for ratio in (1.0, 2.0, 4.0, 8.0)]
     iterations = {}
     for line in (True, False):
         monkeypatch.setattr(multigrid, "LINE_RELAXATION", line)
-        monkeypatch.setattr(poisson, "_WORKSPACES", {})  # a fresh workspace compiles its smoother
         for ratio, grid, kappa, dirichlet, u_ref in problems:
-            res = poisson.PoissonSolver(grid).solve(kappa, dirichlet, method="mgpcg", tol=1e-7)
-            assert poisson._workspace(3, 1).mg.line == line
+            solver = poisson.PoissonSolver(grid)  # its levels read LINE_RELAXATION
+            rows = [lay.rows for lay in solver.levels]
+            assert rows[0] == (line and ratio > 1.0)
+            if line and ratio == 8.0:
+                assert rows[-2:] == [False, False] and rows[:3] == [True, True, True], rows
+            res = solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-7)
             assert res.relres <= 1e-7
             assert np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-6
             iterations[line, ratio] = res.iterations
-    assert iterations[True, 1.0] <= iterations[False, 1.0], iterations
+    assert iterations[True, 1.0] == iterations[False, 1.0], iterations
     for ratio in (2.0, 4.0, 8.0):
         assert iterations[True, ratio] < iterations[False, ratio], iterations
 

@@ -28,13 +28,17 @@ the V-cycle's rate degrade with depth, so the default is the W-cycle (``gamma = 
 costs barely more (each coarser level has 1/8 of the cells) and converges independently of the
 grid size; levels under ``w_min_cells`` are visited once (V), which saves kernel launches and does
 not change the iteration counts. The smoother is red-black Gauss-Seidel (``nu`` sweeps red-then-
-black before the coarse correction, black-then-red after it): in 3D of whole rows of the last axis
-(z, contiguous; zebra line relaxation: each row's tridiagonal system solved exactly, red and black
-by the (i, j) parity), in 2D of cells. City cells are flat (h_z = h_x / 2 at 64 x 64 x 16 over
-1 km x 1 km x 120 m: the vertical conductances 4x the horizontal), and a point smoother hardly damps
-errors smooth along z and rough across it; solving the rows does, and MGPCG there needs 5 iterations
-instead of 8-9 at about the same cost each (the rows' LU factors depend on the conductances alone:
-``setup`` computes them once per problem, a sweep is left a multiply-add per cell and direction).
+black before the coarse correction, black-then-red after it), of cells, or on 3D levels of flat
+cells (``flat_cells``: x and y at least 1.5x z) of whole rows of the last axis (z, contiguous;
+zebra line relaxation: each row's tridiagonal system solved exactly, red and black by the (i, j)
+parity). City cells are flat (h_z = h_x / 2 at 64 x 64 x 16 over 1 km x 1 km x 120 m: the vertical
+conductances 4x the horizontal), and a point smoother hardly damps errors smooth along z and rough
+across it; solving the rows does: MGPCG there needs 5 iterations instead of 8-9 at about the same
+cost each, since the rows' LU factors depend on the conductances alone (``setup`` computes them
+once per problem) and a sweep is left a multiply-add per cell and direction. On cubes rows take as
+many iterations at 1.1x the cost, so cubic levels keep the point smoother. Which levels relax by
+rows is a compile-time switch of the kernels (``rows_mode``): a flat city compiles them with rows,
+a cubic grid without, and only a mixed hierarchy reads each level's flag at run time.
 The coarsest level (at most 4 cells per axis) gets symmetric lexicographic Gauss-Seidel sweeps
 from zero. So the cycle is a symmetric operator and can precondition CG. A V-cycle is also positive definite whatever the coarse
 operators; a W-cycle's second visit iterates the coarse cycle, and where the rediscretised coarse
@@ -55,7 +59,7 @@ import taichi as ti
 from .. import runtime
 from ..grid import Grid
 
-GEOM = ti.types.vector(7, ti.i32)  # (offset, nx, ny, nz, stride_x, stride_y, stride_z)
+GEOM = ti.types.vector(8, ti.i32)  # (offset, nx, ny, nz, stride_x, stride_y, stride_z, rows)
 COARSEST_MAX_CELLS_PER_AXIS = 4
 FUSE_MAX_CELLS_CPU = 16384  # see Hierarchy.__init__
 FUSE_WHOLE_MAX_CELLS_CPU = 65536  # see Hierarchy.__init__
@@ -65,7 +69,10 @@ _OFFSETS = {2: tuple((i, j, 0) for i in (0, 1) for j in (0, 1)),
             3: tuple((i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1))}
 
 
-LINE_RELAXATION = True  # 3D: relax whole rows of the last axis at once (see Hierarchy._line)
+LINE_RELAXATION = True  # 3D: relax whole rows of the last axis on flat levels (see Layout.rows)
+# a level's rows are relaxed whole when its cells are at least this much wider than tall: at 2:1
+# that took 5 MGPCG iterations instead of 8-9; on cubes as many as the point smoother, 10 % slower
+LINE_MIN_ASPECT = 1.5
 ROW_LOOPS = None  # None: rows on CPU backends, cells elsewhere; True/False forces (tests)
 
 
@@ -78,21 +85,23 @@ def _row_loops() -> bool:
 
 @dataclass(frozen=True)
 class Layout:
-    """One level: ``shape`` cells, stored from flat index ``offset`` over ``size`` padded slots."""
+    """One level: ``shape`` cells, stored from flat index ``offset`` over ``size`` padded slots;
+    ``rows``: smoothed by whole rows of the last axis (line relaxation) instead of by cells."""
 
     shape: tuple[int, int, int]
     offset: int
     strides: tuple[int, int, int]
     size: int
+    rows: bool = False
 
     @staticmethod
-    def of(shape, offset: int, planar: bool) -> "Layout":
+    def of(shape, offset: int, planar: bool, rows: bool = False) -> "Layout":
         nx, ny, nz = (int(n) for n in shape)
         if planar:
             strides, size = (ny + 2, 1, 0), (nx + 2) * (ny + 2)
         else:
             strides, size = ((ny + 2) * (nz + 2), nz + 2, 1), (nx + 2) * (ny + 2) * (nz + 2)
-        return Layout((nx, ny, nz), int(offset), strides, size)
+        return Layout((nx, ny, nz), int(offset), strides, size, bool(rows) and not planar)
 
     @property
     def cells(self) -> int:
@@ -112,14 +121,23 @@ def coarsened_axes(grid: Grid) -> tuple[int, ...]:
     return tuple(a for a in active if grid.spacing[a] <= SEMI_COARSENING_RATIO * h_min)
 
 
+def flat_cells(grid: Grid) -> bool:
+    """Whether ``grid``'s cells are at least LINE_MIN_ASPECT times wider (x and y) than tall, with
+    rows of more than one cell: where z couples strongly and a point smoother hardly damps errors
+    smooth along z, so its levels relax whole rows (with ``LINE_RELAXATION``)."""
+    hx, hy, hz = grid.spacing
+    return (LINE_RELAXATION and not grid.planar and grid.shape[2] > 1
+            and min(hx if grid.shape[0] > 1 else np.inf, hy if grid.shape[1] > 1 else np.inf) >= LINE_MIN_ASPECT * hz)
+
+
 def layouts(grid: Grid) -> list[Layout]:
     """Levels from ``grid`` down to the first with at most COARSEST_MAX_CELLS_PER_AXIS per axis,
     stored one after the other from flat index 0."""
-    out = [Layout.of(grid.shape, 0, grid.planar)]
+    out = [Layout.of(grid.shape, 0, grid.planar, flat_cells(grid))]
     g = grid
     while max(g.shape) > COARSEST_MAX_CELLS_PER_AXIS:
         g = g.coarsened(coarsened_axes(g))
-        out.append(Layout.of(g.shape, out[-1].offset + out[-1].size, grid.planar))
+        out.append(Layout.of(g.shape, out[-1].offset + out[-1].size, grid.planar, flat_cells(g)))
     return out
 
 
@@ -219,7 +237,7 @@ class Hierarchy:
         self.c2 = make(self.real) if self.dim == 3 else None
         self.sink = make(self.real)  # conductance into Dirichlet neighbours
         self.mask = make(ti.i8)  # != 0: Dirichlet cell
-        self.line = self.dim == 3 and LINE_RELAXATION  # read when a kernel compiles
+        self.line = self.dim == 3  # levels may relax by rows (``rows_mode``)
         # the rows' LU factors (``_factor_rows``): upper off-diagonal over pivot, 1 / pivot
         self.row_upper = make(self.real) if self.line else None
         self.row_inverse = make(self.real) if self.line else None
@@ -254,9 +272,9 @@ class Hierarchy:
         end = levels[-1].offset + levels[-1].size
         if end > self.capacity or len(levels) > self.MAX_LEVELS:
             raise ValueError(f"{end} padded cells in {len(levels)} levels exceed this hierarchy")
-        table = np.zeros((self.MAX_LEVELS, 7), np.int32)
+        table = np.zeros((self.MAX_LEVELS, 8), np.int32)
         for l, lay in enumerate(levels):
-            table[l] = (lay.offset, *lay.shape, *lay.strides)
+            table[l] = (lay.offset, *lay.shape, *lay.strides, int(lay.rows))
         self.geoms.from_numpy(table)
         self.n_levels[None] = len(levels)
         for f in self.fields():
@@ -370,30 +388,41 @@ class Hierarchy:
                     self.e[base + k] = 0
 
     @ti.func
-    def half_sweep(self, g, color: ti.template(), from_zero, w):
-        """Relax the cells (point) or rows (line) of ``color`` on level g; ``from_zero``: e = 0
-        before, so this writes every cell."""
-        if ti.static(self.line):
-            self._line_sweep(g, color, from_zero)
-        elif from_zero:
+    def _point_sweep(self, g, color: ti.template(), from_zero, w):
+        if from_zero:
             for_cells(g, -1, self.dim, self._relax_from_zero, color, None, w)
         else:
             for_cells(g, color, self.dim, self._relax, None, None, w)
 
+    @ti.func
+    def half_sweep(self, g, color: ti.template(), from_zero, w, rows: ti.template()):
+        """Relax the rows or cells of ``color`` on level g; ``from_zero``: e = 0 before, so this
+        writes every cell. ``rows`` (``rows_mode``): 0 cells, 1 rows, 2 as the level says."""
+        if ti.static(rows == 1):
+            self._line_sweep(g, color, from_zero)
+        elif ti.static(rows == 2):
+            if g[7] != 0:
+                self._line_sweep(g, color, from_zero)
+            else:
+                self._point_sweep(g, color, from_zero, w)
+        else:
+            self._point_sweep(g, color, from_zero, w)
+
     @ti.kernel
-    def _smooth(self, level: ti.i32, color: ti.template(), first: ti.template(), omega: ti.f64):
+    def _smooth(self, level: ti.i32, color: ti.template(), first: ti.template(), omega: ti.f64,
+                rows: ti.template()):
         g = self.geoms[level]
         w = ti.cast(omega, self.real)
         if ti.static(first):
-            self.half_sweep(g, color, True, w)
+            self.half_sweep(g, color, True, w, rows)
         else:
-            self.half_sweep(g, color, False, w)
+            self.half_sweep(g, color, False, w, rows)
 
     def sweep(self, level: int, order: str = "rb", first: bool = False) -> None:
         """One red-black sweep of level ``level`` in ``order`` ("rb" or "br"); ``first``: e = 0 before."""
         colors = (0, 1) if order == "rb" else (1, 0)
-        self._smooth(level, colors[0], first, self.omega)
-        self._smooth(level, colors[1], False, self.omega)
+        self._smooth(level, colors[0], first, self.omega, self.rows_mode)
+        self._smooth(level, colors[1], False, self.omega, self.rows_mode)
 
     # -- transfers ----------------------------------------------------------------------------
 
@@ -446,16 +475,22 @@ class Hierarchy:
         for_cells(gc, -1, self.dim, self._coarsen_cell, None, None, gf)
 
     @ti.func
-    def _restrict_cell(self, I, c, g, red_only: ti.template(), unused_b: ti.template(), gf):
+    def _restrict_cell(self, I, c, g, red_only: ti.template(), rows: ti.template(), gf):
         # r_coarse = P^T (r - A e)_fine: the sum of the children's residuals. After a Gauss-Seidel
         # half sweep of the black cells (omega = 1) their residuals are 0 (their neighbours are
-        # red and did not change), so with red_only only the red children are evaluated.
+        # red and did not change), so with red_only only the red children are evaluated (the
+        # children in red rows, on a level relaxed by rows).
         acc = ti.cast(0, self.real)
         if self.mask[c] == 0:
             for d in ti.static(_OFFSETS[self.dim]):
                 ok, f, J = self._child(I, g, gf, d)
-                if ti.static(red_only and self.line):
-                    ok = ok and (J[0] + J[1]) % 2 == 0
+                if ti.static(red_only and rows == 1):
+                    ok = ok and (J[0] + J[1]) % 2 == 0  # the row's colour
+                elif ti.static(red_only and rows == 2):
+                    parity = J[0] + J[1]
+                    if gf[7] == 0:
+                        parity += J[2]
+                    ok = ok and parity % 2 == 0
                 elif ti.static(red_only):
                     ok = ok and (J[0] + J[1] + J[2]) % 2 == 0
                 if ok and self.mask[f] == 0:
@@ -464,9 +499,9 @@ class Hierarchy:
         self.r[c] = acc
 
     @ti.kernel
-    def _restrict(self, fine: ti.i32, red_only: ti.template()):
+    def _restrict(self, fine: ti.i32, red_only: ti.template(), rows: ti.template()):
         gf, gc = self.geoms[fine], self.geoms[fine + 1]
-        for_cells(gc, -1, self.dim, self._restrict_cell, red_only, None, gf)
+        for_cells(gc, -1, self.dim, self._restrict_cell, red_only, rows, gf)
 
     @ti.func
     def _prolong_cell(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), gc):
@@ -504,13 +539,14 @@ class Hierarchy:
             self._coarse_body(level, sweeps)
 
     @ti.func
-    def _pre_smooth(self, g, nu, w, from_zero):
+    def _pre_smooth(self, g, nu, w, from_zero, rows: ti.template()):
         for s in range(nu):
-            self.half_sweep(g, 0, s == 0 and from_zero, w)
-            self.half_sweep(g, 1, False, w)
+            self.half_sweep(g, 0, s == 0 and from_zero, w, rows)
+            self.half_sweep(g, 1, False, w, rows)
 
     @ti.func
-    def small_cycle_body(self, top, from_zero, nu, gamma, w_min_cells, sweeps, omega, red_only: ti.template()):
+    def small_cycle_body(self, top, from_zero, nu, gamma, w_min_cells, sweeps, omega, red_only: ti.template(),
+                         rows: ti.template()):
         """``cycle(top, from_zero)`` on the calling thread (inside a serialized loop): the same
         operations in the same order as ``cycle``'s launches, its recursion unrolled with a visit
         counter per level."""
@@ -526,8 +562,8 @@ class Hierarchy:
                 entering = False
             elif entering:
                 g = self.geoms[l]
-                self._pre_smooth(g, nu, w, fz)
-                for_cells(self.geoms[l + 1], -1, self.dim, self._restrict_cell, red_only, None, g)
+                self._pre_smooth(g, nu, w, fz, rows)
+                for_cells(self.geoms[l + 1], -1, self.dim, self._restrict_cell, red_only, rows, g)
                 self.visits[l] = 0
                 l += 1
                 fz = True
@@ -543,19 +579,19 @@ class Hierarchy:
                     g = self.geoms[l]
                     for_cells(g, -1, self.dim, self._prolong_cell, None, None, self.geoms[l + 1])
                     for s in range(nu):
-                        self.half_sweep(g, 1, False, w)
-                        self.half_sweep(g, 0, False, w)
+                        self.half_sweep(g, 1, False, w, rows)
+                        self.half_sweep(g, 0, False, w, rows)
                     if l == top:
                         break
                     l -= 1
 
     @ti.kernel
     def _small_cycle(self, top: ti.i32, from_zero: ti.i32, nu: ti.i32, gamma: ti.i32, w_min_cells: ti.i32,
-                     sweeps: ti.i32, omega: ti.f64, red_only: ti.template()):
+                     sweeps: ti.i32, omega: ti.f64, red_only: ti.template(), rows: ti.template()):
         """``cycle(top, from_zero)`` in one launch on one thread (``small_cycle_body``)."""
         ti.loop_config(serialize=True)
         for _ in range(1):
-            self.small_cycle_body(top, from_zero, nu, gamma, w_min_cells, sweeps, omega, red_only)
+            self.small_cycle_body(top, from_zero, nu, gamma, w_min_cells, sweeps, omega, red_only, rows)
 
     # -- host ---------------------------------------------------------------------------------
 
@@ -563,7 +599,7 @@ class Hierarchy:
         """Coarse conductances and masks from level 0's (call after level 0 changed)."""
         for fine in range(len(self.levels) - 1):
             self._coarsen(fine)
-        if self.line:
+        if self.rows_mode:
             self._factor_rows()
 
     def fused(self, level: int = 0) -> bool:
@@ -572,10 +608,19 @@ class Hierarchy:
         return level < len(lv) - 1 and (lv[level].cells < self.fuse_max_cells
                                         or (level == 0 and lv[0].cells <= self.fuse_whole_max_cells))
 
+    @property
+    def rows_mode(self) -> int:
+        """How the smoothed levels (all but the coarsest) relax, a compile-time switch of the
+        kernels: 0 each by cells, 1 each by rows, 2 each as its ``Layout.rows`` says (at run time).
+        A flat city grid is 1 and a cubic one 0, each with its own kernels and no branch."""
+        smoothed = {lay.rows for lay in self.levels[:-1]} if self.line else set()
+        return 0 if True not in smoothed else 1 if smoothed == {True} else 2
+
     def cycle_args(self) -> tuple:
-        """(nu, gamma, w_min_cells, coarse_sweeps, omega, red_only): the arguments of
+        """(nu, gamma, w_min_cells, coarse_sweeps, omega, red_only, rows_mode): the arguments of
         ``small_cycle_body`` after (top, from_zero)."""
-        return self.nu, self.gamma, self.w_min_cells, self.coarse_sweeps, self.omega, self.nu > 0 and self.omega == 1.0
+        return (self.nu, self.gamma, self.w_min_cells, self.coarse_sweeps, self.omega,
+                self.nu > 0 and self.omega == 1.0, self.rows_mode)
 
     def cycle(self, level: int = 0, from_zero: bool = True) -> None:
         """e(level) <- one cycle's approximation of A^-1 r(level), starting from e = 0 or, when
@@ -590,7 +635,7 @@ class Hierarchy:
             return
         for s in range(self.nu):
             self.sweep(level, "rb", first=(from_zero and s == 0))
-        self._restrict(level, self.nu > 0 and self.omega == 1.0)
+        self._restrict(level, self.nu > 0 and self.omega == 1.0, self.rows_mode)
         # the coarsest level is solved, not iterated: one visit suffices; levels too small to
         # outweigh the kernel launches are visited once too
         again = level + 2 < len(lv) and lv[level + 1].cells >= self.w_min_cells
@@ -606,4 +651,4 @@ class Hierarchy:
         point smoother touches every cache line, so its true traffic is up to twice this)."""
         n = self.levels[level].cells
         fb = 8 if self.real == ti.f64 else 4
-        return n * fb * (4 + self.dim + (1 if self.line else 0))
+        return n * fb * (4 + self.dim + (1 if self.levels[level].rows else 0))

@@ -266,7 +266,8 @@ class _Workspace:
 
     @ti.kernel
     def _pcg_serial(self, fresh: ti.i32, bnorm: ti.f64, tol: ti.f64, limit: ti.f64, steps: ti.i32, nu: ti.i32,
-                    gamma: ti.i32, w_min_cells: ti.i32, sweeps: ti.i32, omega: ti.f64, red_only: ti.template()) -> ti.i32:
+                    gamma: ti.i32, w_min_cells: ti.i32, sweeps: ti.i32, omega: ti.f64, red_only: ti.template(),
+                    rows: ti.template()) -> ti.i32:
         """Up to ``steps`` MGPCG iterations on one thread, in one launch: ``run_mgpcg``'s host loop
         (the same cell bodies in the same order; its sums serial, so the same whatever the thread
         count). ``fresh``: the first iteration of a solve (no previous direction); stops after an
@@ -281,7 +282,7 @@ class _Workspace:
             first = fresh
             self.pcg_state[2] = 0.0
             while done < steps:
-                self.mg.small_cycle_body(0, 1, nu, gamma, w_min_cells, sweeps, omega, red_only)
+                self.mg.small_cycle_body(0, 1, nu, gamma, w_min_cells, sweeps, omega, red_only, rows)
                 rz_new = sum_cells(g, self.dim, self._dot_cell, None, None, 0)
                 beta = ti.f64(0.0)
                 if first == 0:
