@@ -236,6 +236,13 @@ def test_one_thread_per_cell_loops(monkeypatch):
     for method in ("mgpcg", "sor"):  # every kernel kind: plain, coloured, reducing, transfers
         u = poisson.PoissonSolver(grid).solve(kappa, dirichlet, method=method, tol=1e-9).u
         assert np.linalg.norm(u - u_ref) / np.linalg.norm(u_ref) <= 1e-5
+    # flat cells: the line sweeps (a thread per row there too) and the mixed hierarchy's per-level switch
+    for ratio in (2.0, 8.0):
+        grid, kappa, dirichlet, u_ref = _flat_cells(ratio, np.random.default_rng(3))
+        solver = poisson.PoissonSolver(grid)
+        assert solver.levels[0].rows
+        res = solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-9)
+        assert res.iterations <= 10 and np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-6
 
 
 def test_float64_runtime_in_a_subprocess():
