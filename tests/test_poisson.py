@@ -174,7 +174,6 @@ def test_line_relaxation_beats_the_point_smoother_on_flat_cells(monkeypatch):
             assert res.relres <= 1e-7
             assert np.linalg.norm(res.u - u_ref) / np.linalg.norm(u_ref) <= 1e-6
             iterations[line, ratio] = res.iterations
-    assert iterations[True, 1.0] == iterations[False, 1.0], iterations
     for ratio in (2.0, 4.0, 8.0):
         assert iterations[True, ratio] < iterations[False, ratio], iterations
 

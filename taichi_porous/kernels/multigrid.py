@@ -335,8 +335,8 @@ class Hierarchy:
         self.e[c] = v
 
     @ti.func
-    def _factor_row(self, I, c, g, unused_a: ti.template(), unused_b: ti.template(), unused_q):
-        # called for k = 0 only: the Thomas algorithm's elimination of the row's matrix, which
+    def _factor_row(self, c, g):
+        # c: the row's first cell. The Thomas algorithm's elimination of the row's matrix, which
         # depends on the conductances alone, so a sweep is left two multiply-adds per cell
         upper = ti.cast(0, self.real)
         for k in range(g[3]):
@@ -353,7 +353,7 @@ class Hierarchy:
         for level, i, j in ti.ndrange(self.n_levels[None], g0[1], g0[2]):
             g = self.geoms[level]
             if i < g[1] and j < g[2]:
-                self._factor_row(ti.Vector([i, j, 0]), flat_index(g, i, j, 0), g, None, None, 0)
+                self._factor_row(flat_index(g, i, j, 0), g)
 
     @ti.func
     def _line(self, i, j, g, from_zero):
