@@ -205,7 +205,8 @@ def profile(scenario, method: str = "decentralized", options=None, onboard_agent
 # ------------------------------------------------------------------------------------ onboard
 def _onboard_once(scenario, agent_id: str, options) -> dict:
     """Replan ``agent_id`` at t = 0 from shared information only (module docstring)."""
-    from .planning.decentralized import epoch_times, hard_end_slab
+    from .planning.decentralized import hard_end_slab
+    from .planning.prediction import epoch_times
     from .planning.single import AgentState, Context, choose, flight_slabs, forbidden_for, mark, shared_family
 
     t0 = time.perf_counter()

@@ -62,16 +62,6 @@ def _arc_step(grid, scenario, slab_seconds: float) -> float:
     return step
 
 
-def _epochs(scenario, options, method: str) -> np.ndarray:
-    """Start times (s) of the information updates (decentralized), else [0]."""
-    ui = options.update_interval if method == "decentralized" else None
-    if not ui:
-        return np.zeros(1)
-    step = scenario.time_step
-    interval = max(step, round(ui / step) * step)
-    return np.arange(0.0, scenario.horizon, interval)
-
-
 def _max_lengths(scenario, epochs) -> np.ndarray:
     """(agents, epochs) streamline length cap v_max (T - t0) (m); <= 0 where nothing is traced."""
     out = np.zeros((len(scenario.agents), len(epochs)))
@@ -98,7 +88,7 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     TAICHI_POROUS_PRECISION, else f32). Pure arithmetic: nothing is allocated, Taichi is not
     initialised."""
     from .kernels.multigrid import layouts
-    from .planning.prediction import plan_slabs
+    from .planning.prediction import epoch_times, plan_slabs
 
     if method not in METHODS:
         raise ValueError(f"method {method!r}: expected one of {', '.join(METHODS)}")
@@ -149,7 +139,8 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
         occupancy += 2 * k * n  # scratch_numpy: u8 copy + bool
 
     # streamlines: one tracer per distinct max_points, the cache keeps TRACER_CACHE of them
-    epochs = _epochs(scenario, options, method)
+    # the decentralized planner's epochs (every update and event), else one
+    epochs = np.asarray(epoch_times(scenario, options.update_interval)[1] if method == "decentralized" else [0.0])
     lengths = _max_lengths(scenario, epochs)
     trace_step = 0.5 * min(grid.spacing[: grid.ndim])
     max_points = np.unique(np.ceil(lengths[lengths > 0] / trace_step).astype(np.int64) + 8)

@@ -219,11 +219,29 @@ def test_fused_small_levels_match_launches_per_level(planar):
 def test_bench_solve_times_serial_iterations_against_stepped_ones_on_one_problem():
     from taichi_porous.bench import solve
 
-    r = solve.run(n=12, repeats=1, baselines=False, serial_n=16)["serial"]
+    r = solve.run(n=12, repeats=1, baselines=False, serial_n=16, rows_problems=0)
+    assert "rows" not in r
+    r = r["serial"]
     assert r["cells"] == 16**3 and r["applies"] == poisson.solver_for(ref.obstacle_problem(16)[0]).serial_iterations()
     assert r["serial"]["iterations"] == r["stepped"]["iterations"] > 0
     assert r["stepped_over_serial"] == r["stepped"]["seconds"] / r["serial"]["seconds"] > 0
     assert poisson.solver_for(ref.obstacle_problem(16)[0]).mg_serial_pcg  # left as it was
+
+
+def test_bench_solve_times_rows_against_cells_on_the_bench_city_fields():
+    """``bench solve``'s line-relaxation figures: the same planning fields of ``bench plan``'s
+    city (flat cells) with rows and with the point smoother; rows take fewer iterations, both
+    reach the tolerance by the reference matrix, and the switch is left as it was."""
+    from taichi_porous.bench import solve
+
+    r = solve.run(n=12, repeats=1, baselines=False, serial_n=None, rows_problems=2)["rows"]
+    assert r["grid"] == [64, 64, 16] and r["aspect"] >= multigrid.LINE_MIN_ASPECT and r["problems"] == 2
+    assert r["rows"]["levels_by_rows"] > 0 and r["cells"]["levels_by_rows"] == 0
+    for name in ("rows", "cells"):
+        assert r[name]["max_relres"] <= solve.TOL and len(r[name]["iterations"]) == 2
+    assert all(a < b for a, b in zip(r["rows"]["iterations"], r["cells"]["iterations"]))
+    assert r["cells_over_rows"] == r["cells"]["median_seconds"] / r["rows"]["median_seconds"] > 0
+    assert multigrid.LINE_RELAXATION
 
 
 def test_one_thread_per_cell_loops(monkeypatch):

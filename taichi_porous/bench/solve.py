@@ -18,6 +18,14 @@ ball (u = 1) and a goal ball (u = 0), tolerance 1e-6 on ``||b - A u|| / ||b||``.
   in one single-threaded launch (``PoissonSolver.mg_serial_pcg``, where the cycle is one launch:
   CPU, at most 65536 cells, one or two threads; ``applies`` says whether it does here) against a
   launch per vector step, medians of ``repeats`` solves each after a first, in the same run.
+- rows: on the field grid of ``bench plan``'s city (64 x 64 x 16 cells 2.1 times wider than tall,
+  solved on 2 x 2 x 2 blocks as the planner does with ``--field-coarsen 2``), the first
+  ``rows_problems`` agents' Darcy problems (start ball to goal ball, no risk) solved by MGPCG
+  from zero with line relaxation (``multigrid.LINE_RELAXATION``, each level of flat cells
+  relaxing whole z rows) and with the point smoother, in the same run: per setting the
+  iterations and the median time per solve over ``repeats`` passes after a first (which
+  compiles that setting's kernels, ``compile_seconds``), and each solution's relres from the
+  reference matrix.
 All relres figures are recomputed from the reference matrix (independent of the Taichi code).
 """
 from __future__ import annotations
@@ -30,7 +38,7 @@ import time
 import numpy as np
 
 from .. import runtime
-from ..kernels import poisson
+from ..kernels import multigrid, poisson
 from . import reference
 
 TOL = 1e-6
@@ -117,11 +125,57 @@ def _serial_vs_stepped(n: int, repeats: int) -> dict:
     return out
 
 
+def _city_fields(agents: int):
+    """(field grid, [(kappa, dirichlet)] of the first ``agents`` agents) of ``bench plan``'s city:
+    its map's solid (obstacles dilated by the clearance) and each agent's start and goal, on the
+    blocks of 2 x 2 x 2 cells the planner solves on with ``--field-coarsen 2``."""
+    from .. import obstacles, scenario
+    from ..planning import field
+    from .plan import PLAN_CITY, city_for
+    from .scenarios import random_city
+
+    args, _ = city_for(agents, dict(PLAN_CITY))
+    s = scenario.from_dict(random_city(agents, 0, **args))
+    solid = obstacles.solid_mask(s)
+    options = field.FieldOptions(coarsen=2)
+    return (field.field_grid(s.grid, options)[0],
+            [field.problem(s.grid, solid, a.start, a.goal, None, options) for a in s.agents])
+
+
+def _rows_vs_cells(problems: int, repeats: int) -> dict:
+    grid, fields = _city_fields(problems)
+    out = {"grid": list(grid.shape), "aspect": grid.spacing[0] / grid.spacing[2], "problems": len(fields)}
+    saved = multigrid.LINE_RELAXATION
+    try:
+        for name, line in (("rows", True), ("cells", False)):
+            multigrid.LINE_RELAXATION = line
+            solver = poisson.PoissonSolver(grid)  # its levels read LINE_RELAXATION
+            t0 = time.perf_counter()
+            solver.solve(*fields[0], method="mgpcg", tol=TOL)
+            first = time.perf_counter() - t0
+            times, results = [], []
+            for _ in range(repeats):
+                for kappa, dirichlet in fields:
+                    t0 = time.perf_counter()
+                    results.append(solver.solve(kappa, dirichlet, method="mgpcg", tol=TOL))
+                    runtime.sync()
+                    times.append(time.perf_counter() - t0)
+            relres = [reference.assemble_dirichlet(grid, *f).relres(r.u) for f, r in zip(fields, results)]
+            out[name] = {"levels_by_rows": sum(lay.rows for lay in solver.levels), "levels": len(solver.levels),
+                         "iterations": [r.iterations for r in results[:len(fields)]],
+                         "median_seconds": statistics.median(times),
+                         "compile_seconds": max(first - statistics.median(times), 0.0), "max_relres": max(relres)}
+    finally:
+        multigrid.LINE_RELAXATION = saved
+    out["cells_over_rows"] = out["cells"]["median_seconds"] / out["rows"]["median_seconds"]
+    return out
+
+
 def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0, baselines: bool = True,
-        serial_n: int | None = 40) -> dict:
+        serial_n: int | None = 40, rows_problems: int = 12) -> dict:
     """Benchmark on n^3 cells; returns the figures described in the module docstring (without
     scipy CG, pyamg and the bandwidth unless ``baselines``, without ``serial`` when ``serial_n``
-    is None)."""
+    is None, without ``rows`` when ``rows_problems`` is 0)."""
     info = runtime.ensure()
     grid, kappa, dirichlet = reference.obstacle_problem(n)
     solver = poisson.solver_for(grid)
@@ -141,6 +195,8 @@ def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0, baselines: bo
         out.update(scipy_cg=_scipy_cg(system, cg_seconds), pyamg=_pyamg(system), bandwidth=_bandwidth(solver, repeats))
     if serial_n:
         out["serial"] = _serial_vs_stepped(serial_n, repeats)
+    if rows_problems:
+        out["rows"] = _rows_vs_cells(rows_problems, repeats)
     return out
 
 

@@ -39,6 +39,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..scenario import Scenario
+from .prediction import epoch_times
 from .result import PlanResult, assemble
 from .sequential import priority_order
 from ..engine import FamilyTask, Local
@@ -91,17 +92,6 @@ def _mark_kept(ctx, held, t_u: float) -> None:
             mark_choice(ctx, a, choice, since=t_u)
             ctx.occupancy.add_scratch(+1)
             ctx.occupancy.clear_scratch()
-
-
-def epoch_times(scenario: Scenario, update_interval) -> tuple[float | None, list]:
-    """(update interval rounded to the time step (s), or None without updates; the planning
-    epochs' start times (s), from 0): every update, and every event, which is an information
-    update for everyone (every agent replans from its state then)."""
-    step, horizon = scenario.time_step, scenario.horizon
-    interval = max(step, round(update_interval / step) * step) if update_interval else None
-    regular = list(np.arange(0.0, horizon, interval)) if interval else [0.0]
-    event_times = sorted({round(ev.at / step) * step for ev in scenario.events if ev.at < horizon})
-    return interval, sorted({round(t, 9) for t in regular + event_times})
 
 
 def hard_end_slab(slabs, t_end: float, interval, horizon: float) -> int:

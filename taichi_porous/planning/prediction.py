@@ -94,6 +94,17 @@ def plan_slabs(scenario, slab_count: int | None, method: str, update_interval: f
     return Slabs.cover(scenario.horizon, scenario.time_step, target, update_interval)
 
 
+def epoch_times(scenario, update_interval) -> tuple[float | None, list]:
+    """(update interval rounded to the time step (s), or None without updates; the planning
+    epochs' start times (s), from 0): every update, and every event, which is an information
+    update for everyone (every agent replans from its state then)."""
+    step, horizon = scenario.time_step, scenario.horizon
+    interval = max(step, round(update_interval / step) * step) if update_interval else None
+    regular = list(np.arange(0.0, horizon, interval)) if interval else [0.0]
+    event_times = sorted({round(ev.at / step) * step for ev in scenario.events if ev.at < horizon})
+    return interval, sorted({round(t, 9) for t in regular + event_times})
+
+
 def windows(family: Family, slabs: Slabs, t0: float, deadline: float, v_min: float, v_max: float,
             after_arrival: str = "hold", present_from: float | None = None) -> np.ndarray:
     """(C, K, 2) float32 arc windows [lo, hi] per candidate and slab; lo > hi marks an empty window
