@@ -222,8 +222,7 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
         with ctx.timer.phase("aggregation"):
             occ.clear_scratch()  # an empty family marks nothing: never add a stale scratch
             mark(ctx, other, state[other.id], fam)
-            occ.add_scratch(+1)
-            occ.clear_scratch()
+            occ.add_scratch(+1, clear=True)
     _, own = shared_family(ctx, me, state[me.id])
     first, end = flight_slabs(ctx, me, state[me.id])
     if options.update_interval:  # as the planner's first epoch: hard over the commit window and the next

@@ -130,7 +130,10 @@ def _occupancy(grid, slabs, column_loops):
 
 
 @pytest.mark.parametrize("column_loops", [False, True])
-def test_count_is_sum_of_scratches_and_remove(column_loops):
+@pytest.mark.parametrize("clear", [False, True])
+def test_count_is_sum_of_scratches_and_remove(column_loops, clear):
+    """The count is the sum of the scratches added, less those taken out; with ``clear`` each add
+    also empties the scratch, in the same pass."""
     rng = np.random.default_rng(3)
     grid = _grid(False)
     occ = _occupancy(grid, K, column_loops)
@@ -140,12 +143,13 @@ def test_count_is_sum_of_scratches_and_remove(column_loops):
     for a in agents:
         occ.mark(*a, radius)
         scratches.append(occ.scratch_numpy())
-        occ.add_scratch()
+        occ.add_scratch(clear=clear)
+        assert occ.scratch_numpy().any() != clear
     total = np.sum(scratches, axis=0)
     assert total.max() >= 2  # the agents overlap somewhere
     np.testing.assert_array_equal(occ.count_numpy(), total)
     occ.mark(*agents[1], radius)  # recompute agent 1's set and take it out
-    occ.add_scratch(-1)
+    occ.add_scratch(-1, clear=clear)
     np.testing.assert_array_equal(occ.count_numpy(), total - scratches[1])
     occ.clear_scratch()
     assert not occ.scratch_numpy().any()
@@ -253,7 +257,8 @@ def test_occupied_fraction_matches_numpy():
 
 
 @pytest.mark.parametrize("column_loops", [False, True])
-def test_tracked_window_fraction_follows_adds_and_removals(column_loops):
+@pytest.mark.parametrize("clear", [False, True])
+def test_tracked_window_fraction_follows_adds_and_removals(column_loops, clear):
     """With a tracked window, occupied_fraction of that window comes from per-cell counts kept by
     add_scratch: after random marks added and removed (some twice) it equals numpy's fraction of
     the count grid, for a window tracked before and one tracked after the adds."""
@@ -272,11 +277,11 @@ def test_tracked_window_fraction_follows_adds_and_removals(column_loops):
         sets.append((verts, np.concatenate([lo, lo + rng.uniform(-0.3, 0.6, (2, 6, 1)).astype(np.float32)], -1)))
     for verts, win in sets + sets[:2]:  # the first two sets are counted twice
         occ.mark(verts, np.array([5, 5], np.int32), arc, win, 0.25)
-        occ.add_scratch(+1)
+        occ.add_scratch(+1, clear=clear)
     occ.clear_scratch()
     for verts, win in sets[1:4]:
         occ.mark(verts, np.array([5, 5], np.int32), arc, win, 0.25)
-        occ.add_scratch(-1)
+        occ.add_scratch(-1, clear=clear)
     occ.clear_scratch()
     count = occ.count_numpy()
     assert count.max() >= 2 and count.min() == 0

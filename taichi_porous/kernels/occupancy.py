@@ -118,16 +118,19 @@ class Occupancy:
             self._box_known = False
             self._mark(verts, cnt, arcs, win, _spans(win), radius + self._half_diag)
 
-    def add_scratch(self, sign: int = 1) -> None:
-        """count += sign * scratch (sign = +1 adds the scratch's agent, -1 removes it)."""
+    def add_scratch(self, sign: int = 1, clear: bool = False) -> None:
+        """count += sign * scratch (sign = +1 adds the scratch's agent, -1 removes it); with
+        ``clear``, then ``clear_scratch`` in the same pass over the cells."""
         if sign not in (1, -1):
             raise ValueError(f"sign must be +1 or -1, got {sign}")
         if sign > 0 and self._added + 1 > self.max_agents:
             raise OverflowError(f"more than {self.max_agents} agents in the count grid; use count_dtype='int32'")
         box = self._box()
         if box is not None:
-            self._add(sign, *self.track_window, *box[:6])  # z from each slab's box
+            self._add(sign, *self.track_window, *box[:6], bool(clear))  # z from each slab's box
         self._added += sign
+        if clear:
+            self._empty_box()
 
     def track(self, first: int, last: int) -> None:
         """Keep, from now on, each cell's number of slabs in [first, last) that the count holds,
@@ -386,13 +389,27 @@ class Occupancy:
 
     @ti.func
     def _add_cell(self, k, i, j, l, sign, t0, t1):
+        self._add_one(k, i, j, l, sign, t0, t1, False)
+
+    @ti.func
+    def _add_clear_cell(self, k, i, j, l, sign, t0, t1):
+        self._add_one(k, i, j, l, sign, t0, t1, True)
+
+    @ti.func
+    def _add_one(self, k, i, j, l, sign, t0, t1, clear: ti.template()):
         # each count cell has one writer, so a plain read-modify-write; held (per cell, over the
-        # slabs [t0, t1)) is shared by the slabs, so atomic
-        old = ti.cast(self.count[k, i, j, l], ti.i32)
-        c = old + sign * ti.cast(self.scratch[k, i, j, l], ti.i32)
-        self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
-        if t0 <= k < t1 and (old > 0) != (c > 0):
-            ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
+        # slabs [t0, t1)) is shared by the slabs, so atomic. Cells the scratch does not hold (most
+        # of a box) are only read: a store would dirty their lines of the count grid (far larger
+        # than the caches), each written back
+        s = ti.cast(self.scratch[k, i, j, l], ti.i32)
+        if s != 0:
+            old = ti.cast(self.count[k, i, j, l], ti.i32)
+            c = old + sign * s
+            self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
+            if t0 <= k < t1 and (old > 0) != (c > 0):
+                ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
+            if ti.static(clear):
+                self.scratch[k, i, j, l] = ti.u8(0)
 
     @ti.func
     def _clear_cell(self, k, i, j, l, unused_sign, unused_t0, unused_t1):
@@ -400,8 +417,9 @@ class Occupancy:
 
     @ti.kernel
     def _add(self, sign: ti.i32, t0: ti.i32, t1: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32,
-             j0: ti.i32, j1: ti.i32):
-        self._for_marked(k0, k1, i0, i1, j0, j1, self._add_cell, sign, t0, t1)
+             j0: ti.i32, j1: ti.i32, clear: ti.template()):
+        self._for_marked(k0, k1, i0, i1, j0, j1, ti.static(self._add_clear_cell if clear else self._add_cell),
+                         sign, t0, t1)
 
     @ti.kernel
     def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32):

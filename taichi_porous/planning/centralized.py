@@ -62,8 +62,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     for a in agents:
         ctx.occupancy.clear_scratch()
         mark_choice(ctx, a, choices[a.id])
-        ctx.occupancy.add_scratch(+1)
-    ctx.occupancy.clear_scratch()
+        ctx.occupancy.add_scratch(+1, clear=True)
     levelset = None
     history = []
     stuck_ids = []  # in the order they first got stuck
@@ -98,11 +97,9 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     stuck_ids.append(a.id)
                 ctx.occupancy.clear_scratch()
                 continue
-            ctx.occupancy.add_scratch(-1)
-            ctx.occupancy.clear_scratch()
+            ctx.occupancy.add_scratch(-1, clear=True)
             mark_choice(ctx, a, new)
-            ctx.occupancy.add_scratch(+1)
-            ctx.occupancy.clear_scratch()
+            ctx.occupancy.add_scratch(+1, clear=True)
             choices[a.id] = new
         history.append(conflicts)
         if conflicts == 0:

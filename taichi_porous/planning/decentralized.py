@@ -90,8 +90,7 @@ def _mark_kept(ctx, held, t_u: float) -> None:
     with ctx.timer.phase("prediction_sets"):
         for a, choice, *_ in held:
             mark_choice(ctx, a, choice, since=t_u)
-            ctx.occupancy.add_scratch(+1)
-            ctx.occupancy.clear_scratch()
+            ctx.occupancy.add_scratch(+1, clear=True)
 
 
 def hard_end_slab(slabs, t_end: float, interval, horizon: float) -> int:
@@ -213,21 +212,18 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             ctx.occupancy.track(ctx.slabs.index(t_u), risk_end_slab)  # the window every risk field reads
             for a in active:
                 mark(ctx, a, states[a.id], shared[a.id])
-                ctx.occupancy.add_scratch(+1)
-            ctx.occupancy.clear_scratch()
+                ctx.occupancy.add_scratch(+1, clear=True)
 
         risk_slabs = slice(ctx.slabs.index(t_u), risk_end_slab)
 
         def take_out(a, marked=False):  # the count without a's set (``marked``: the scratch holds it)
             if not marked:
                 mark(ctx, a, states[a.id], shared[a.id])
-            ctx.occupancy.add_scratch(-1)
-            ctx.occupancy.clear_scratch()
+            ctx.occupancy.add_scratch(-1, clear=True)
 
         def put_in(a):
             mark(ctx, a, states[a.id], shared[a.id])
-            ctx.occupancy.add_scratch(+1)
-            ctx.occupancy.clear_scratch()
+            ctx.occupancy.add_scratch(+1, clear=True)
 
         def in_conflict(a):
             """Whether a's field is steered this round; leaves a's set in the scratch. Without
@@ -466,8 +462,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 if by_priority:
                     with ctx.timer.phase("prediction_sets"):
                         mark(ctx, a, st, shared[a.id])
-                        ctx.occupancy.add_scratch(+1)
-                        ctx.occupancy.clear_scratch()
+                        ctx.occupancy.add_scratch(+1, clear=True)
             if held and not placed:
                 _mark_kept(ctx, held, t_u)
             if to_keep:  # whatever else failed on this pass is tried again with them kept

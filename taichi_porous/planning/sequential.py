@@ -55,8 +55,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         with ctx.timer.phase("aggregation"):
             mark_choice(ctx, a, choice)
             record_prediction(ctx, a)
-            ctx.occupancy.add_scratch(+1)
-            ctx.occupancy.clear_scratch()
+            ctx.occupancy.add_scratch(+1, clear=True)
         pieces[a.id].append((0.0, choice.arrival_time, choice))
         st.arrived, st.arrived_at = True, choice.arrival_time
         st.position = ctx.planar_point(choice.vertices[-1])
