@@ -83,6 +83,10 @@ def init(arch: str | None = None, precision: str | None = None, threads: int | N
         default_fp=ti.f64 if precision == "f64" else ti.f32,
         default_ip=ti.i32,
         offline_cache=True,
+        # Every UAV recomputes the others' families, so kernels must give the same bits on every
+        # flight computer: fast math (Taichi's default) lets LLVM fuse multiply-adds and reorder
+        # sums as the host CPU allows; strict FP does neither, at no cost measured here
+        fast_math=False,
         random_seed=0,
         log_level=ti.WARN,
         kernel_profiler=os.environ.get("TAICHI_POROUS_PROFILE") == "1",

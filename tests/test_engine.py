@@ -60,6 +60,17 @@ def test_simultaneous_round_fields_do_not_depend_on_the_order_within_a_round(cit
     assert_same_plan(decentralized.plan(city3d, options).plan, decentralized.plan(city3d, options, engine=Reversed()).plan)
 
 
+def test_kernels_use_strict_floating_point():
+    """The driver and every worker initialise Taichi through ``runtime.init``, which turns fast
+    math off: a family must not depend on how a host CPU may fuse, reorder or approximate the
+    arithmetic (every UAV recomputes the others' families)."""
+    import taichi as ti
+    from taichi_porous import runtime
+
+    runtime.ensure()
+    assert ti.lang.impl.current_cfg().fast_math is False
+
+
 def test_default_engine_leaves_the_milp_alone(scenarios_dir, tmp_path):
     # the MILP has no per-agent work and takes no engine: the default (local) must not pass one
     out = tmp_path / "milp.json"
