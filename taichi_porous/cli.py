@@ -473,7 +473,7 @@ def bench():
 @click.option("--serial-n", type=click.IntRange(0, 128), default=40, show_default=True,
               help="Cells per axis of the serial-iteration MGPCG against the stepped one (0: skip).")
 @click.option("--rows-problems", type=click.IntRange(0, 100), default=12, show_default=True,
-              help="Planning fields of bench plan's city solved with line relaxation and with the point smoother (0: skip).")
+              help="Agents of bench plan's city whose fields are solved with line relaxation and with the point smoother (0: skip).")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
 def bench_solve(n, repeats, serial_n, rows_problems, as_json, arch):

@@ -19,8 +19,9 @@ ball (u = 1) and a goal ball (u = 0), tolerance 1e-6 on ``||b - A u|| / ||b||``.
   CPU, at most 65536 cells, one or two threads; ``applies`` says whether it does here) against a
   launch per vector step, medians of ``repeats`` solves each after a first, in the same run.
 - rows: on the field grid of ``bench plan``'s city (64 x 64 x 16 cells 2.1 times wider than tall,
-  solved on 2 x 2 x 2 blocks as the planner does with ``--field-coarsen 2``), the first
-  ``rows_problems`` agents' Darcy problems (start ball to goal ball, no risk) solved by MGPCG
+  solved on 2 x 2 x 2 blocks as the planner does with ``--field-coarsen 2``), the Darcy problems
+  of the ``rows_problems`` agents of that city's seed-0 fleet of that size (its map, start ball
+  to goal ball, no risk) solved by MGPCG
   from zero with line relaxation (``multigrid.LINE_RELAXATION``, each level of flat cells
   relaxing whole z rows) and with the point smoother, in the same run: per setting the
   iterations and the median time per solve over ``repeats`` passes after a first (which
@@ -126,9 +127,9 @@ def _serial_vs_stepped(n: int, repeats: int) -> dict:
 
 
 def _city_fields(agents: int):
-    """(field grid, [(kappa, dirichlet)] of the first ``agents`` agents) of ``bench plan``'s city:
-    its map's solid (obstacles dilated by the clearance) and each agent's start and goal, on the
-    blocks of 2 x 2 x 2 cells the planner solves on with ``--field-coarsen 2``."""
+    """(field grid, [(kappa, dirichlet)] per agent) of ``bench plan``'s city with ``agents`` agents
+    (seed 0): its map's solid (obstacles dilated by the clearance) and each agent's start and goal,
+    on the blocks of 2 x 2 x 2 cells the planner solves on with ``--field-coarsen 2``."""
     from .. import obstacles, scenario
     from ..planning import field
     from .plan import PLAN_CITY, city_for
