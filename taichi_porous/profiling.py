@@ -220,8 +220,7 @@ def _onboard_once(scenario, agent_id: str, options) -> dict:
             continue
         fam, _ = shared_family(ctx, other, state[other.id])
         with ctx.timer.phase("aggregation"):
-            occ.clear_scratch()  # an empty family marks nothing: never add a stale scratch
-            mark(ctx, other, state[other.id], fam)
+            mark(ctx, other, state[other.id], fam)  # an empty family clears the scratch: nothing stale is added
             occ.add_scratch(+1, clear=True)
     _, own = shared_family(ctx, me, state[me.id])
     first, end = flight_slabs(ctx, me, state[me.id])

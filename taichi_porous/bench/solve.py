@@ -145,6 +145,7 @@ def _city_fields(agents: int):
 
 def _rows_vs_cells(problems: int, repeats: int) -> dict:
     grid, fields = _city_fields(problems)
+    systems = [reference.assemble_dirichlet(grid, *f) for f in fields]  # the same for both settings
     out = {"grid": list(grid.shape), "aspect": grid.spacing[0] / grid.spacing[2], "problems": len(fields)}
     saved = multigrid.LINE_RELAXATION
     try:
@@ -161,7 +162,7 @@ def _rows_vs_cells(problems: int, repeats: int) -> dict:
                     results.append(solver.solve(kappa, dirichlet, method="mgpcg", tol=TOL))
                     runtime.sync()
                     times.append(time.perf_counter() - t0)
-            relres = [reference.assemble_dirichlet(grid, *f).relres(r.u) for f, r in zip(fields, results)]
+            relres = [system.relres(r.u) for system, r in zip(systems, results)]
             out[name] = {"levels_by_rows": sum(lay.rows for lay in solver.levels), "levels": len(solver.levels),
                          "iterations": [r.iterations for r in results[:len(fields)]],
                          "median_seconds": statistics.median(times),

@@ -60,7 +60,6 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         failures + unmodelled_events(scenario, "centralized"))
     ctx.occupancy.reset()
     for a in agents:
-        ctx.occupancy.clear_scratch()
         mark_choice(ctx, a, choices[a.id])
         ctx.occupancy.add_scratch(+1, clear=True)
     levelset = None
