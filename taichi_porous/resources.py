@@ -88,6 +88,7 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     TAICHI_POROUS_PRECISION, else f32). Pure arithmetic: nothing is allocated, Taichi is not
     initialised."""
     from .kernels.multigrid import layouts
+    from .kernels.occupancy import slab_capacity
     from .planning.prediction import epoch_times, plan_slabs
 
     if method not in METHODS:
@@ -131,8 +132,9 @@ def estimate(scenario, options, *, method: str = "decentralized", precision: str
     darcy = n * (r + 8 + 3 * r) + r * ((nx + 1) * ny * nz + nx * (ny + 1) * nz + z_faces)
     solver = hierarchy + poisson + darcy
 
-    # occupancy: count int16 + scratch u8 on device; decentralized risk: fraction + clipped copy
-    occupancy = 3 * k * n
+    # occupancy: count int16 + scratch u8 on device, for the instance's slab capacity;
+    # decentralized risk: fraction + clipped copy
+    occupancy = 3 * slab_capacity(k) * n
     if method == "decentralized" and options.rounds > 1:
         occupancy += 2 * 4 * n
     if options.inspect:

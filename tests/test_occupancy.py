@@ -289,3 +289,55 @@ def test_tracked_window_fraction_follows_adds_and_removals(column_loops, clear):
     occ.track(0, 3)  # recounted from the grid
     assert np.allclose(occ.occupied_fraction(0, 3), (count[0:3] > 0).mean(axis=0))
     assert np.allclose(occ.occupied_fraction(2, 6), (count[2:6] > 0).mean(axis=0))  # untracked
+
+
+@pytest.mark.parametrize("planar", [True, False])
+def test_one_count_grid_serves_every_slab_count_up_to_its_capacity(planar):
+    """``occupancy_for`` hands successive plans one instance per grid (its kernels compile once per
+    instance and stay in the process; one per slab count grew a sweep over horizons without
+    bound): after a plan over more slabs has left marks and counts in it, a plan over fewer reads
+    exactly what a fresh instance of that size does; a plan over more than its capacity gets one
+    of at least twice the capacity, and every smaller count after that reuses it."""
+    from taichi_porous.kernels import occupancy
+
+    grid = _grid(planar)
+    rng = np.random.default_rng(5)
+    n_big, n_small = 10, 9
+    big = occupancy.occupancy_for(grid, n_big)
+    assert big.capacity >= n_big
+    verts, count, arc, windows = _agent(rng, grid)
+    big.mark(verts, count, arc, np.tile(windows, (1, 3, 1))[:, :n_big], 0.7)
+    big.add_scratch(+1)  # the scratch kept as well: use() must zero both
+    big.track(0, n_big)
+    assert big.count_numpy().any()
+
+    small = occupancy.occupancy_for(grid, n_small)
+    assert small is big and small.slabs == n_small
+    assert not small.count_numpy().any() and not small.scratch_numpy().any()
+    assert small.count_numpy().shape == (n_small, *grid.shape)
+    fresh = Occupancy(grid, n_small)
+    verts, count, arc, windows = _agent(rng, grid)
+    windows = np.tile(windows, (1, 3, 1))[:, :n_small]
+    for occ in (small, fresh):
+        occ.mark(verts, count, arc, windows, 0.7)
+        occ.add_scratch(+1, clear=True)
+        occ.mark(verts[:1], count[:1], arc[:1], windows[:1], 0.3)
+    np.testing.assert_array_equal(small.count_numpy(), fresh.count_numpy())
+    np.testing.assert_array_equal(small.scratch_numpy(), fresh.scratch_numpy())
+    np.testing.assert_array_equal(small.occupied_fraction(1, n_small, minus_scratch=True),
+                                  fresh.occupied_fraction(1, n_small, minus_scratch=True))
+    assert small.scratch_slab_boxes(0, n_small).tolist() == fresh.scratch_slab_boxes(0, n_small).tolist()
+    fresh.destroy()
+
+    grown = occupancy.occupancy_for(grid, big.capacity + 1)
+    assert grown is not big and grown.capacity >= 2 * big.capacity
+    assert all(occupancy.occupancy_for(grid, k) is grown for k in (1, 3, grown.capacity // 2, grown.capacity))
+    assert occupancy._kept[grid] is grown and len(occupancy._kept) <= occupancy._KEPT
+
+
+def test_slab_capacity_rounds_up_by_at_most_a_quarter():
+    from taichi_porous.kernels.occupancy import slab_capacity
+
+    for k in range(1, 2000):
+        c = slab_capacity(k)
+        assert k <= c <= max(k, 1.25 * k) and slab_capacity(c) == c

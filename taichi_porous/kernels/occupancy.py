@@ -25,7 +25,7 @@ uint8 scratch holding a single agent's marks. Per-agent sets are never stored; a
 is re-marked into the scratch when it is needed (``forbidden``).
 """
 
-import functools
+import collections
 import math
 
 import numpy as np
@@ -42,10 +42,11 @@ _BIG = np.iinfo(np.int32).max
 class Occupancy:
     """Count grid over K slabs plus one agent's scratch marks on ``grid``.
 
-    grid: the planning grid; slabs: K; count_dtype: "int16" (default) or "int32".
+    grid: the planning grid; slabs: K; count_dtype: "int16" (default) or "int32"; capacity: the
+    slabs the fields hold (default K): ``use`` then sets any K up to it, with the same kernels.
     """
 
-    def __init__(self, grid: Grid, slabs: int, count_dtype: str = "int16") -> None:
+    def __init__(self, grid: Grid, slabs: int, count_dtype: str = "int16", capacity: int | None = None) -> None:
         runtime.ensure()
         if int(slabs) < 1:
             raise ValueError(f"slabs must be >= 1, got {slabs}")
@@ -53,19 +54,32 @@ class Occupancy:
             raise ValueError(f"count_dtype {count_dtype!r}: expected one of {', '.join(_COUNT_TYPES)}")
         self.grid = grid
         self.slabs = int(slabs)
+        self.capacity = self.slabs if capacity is None else int(capacity)
+        if self.capacity < self.slabs:
+            raise ValueError(f"capacity {capacity}: expected >= slabs = {slabs}")
         ctype, self._count_itemsize, self.max_agents = _COUNT_TYPES[count_dtype]
-        shape = (self.slabs, *grid.shape)
-        self.count = ti.field(ctype, shape=shape)
-        self.scratch = ti.field(ti.u8, shape=shape)
+        shape = (self.capacity, *grid.shape)
+        # in a tree of their own, so that ``destroy`` frees them (fields made with ti.field(shape=)
+        # live until ti.reset)
+        builder = ti.FieldsBuilder()
+
+        def make(dtype, dims):
+            f = ti.field(dtype)
+            builder.dense(ti.axes(*range(len(dims))), dims).place(f)
+            return f
+
+        self.count = make(ctype, shape)
+        self.scratch = make(ti.u8, shape)
         # Box of what the scratch holds: [k0, k1, i0, i1, j0, j1, l0, l1] (inclusive), so that
         # adding and clearing touch only that box, not the whole K x cells grid.
-        self.box = ti.field(ti.i32, shape=8)
+        self.box = make(ti.i32, (8,))
         # and per slab [i0, i1, j0, j1, l0, l1]: a set is a worm whose slabs hold short stretches of
         # it, so the per-slab boxes hold several times fewer cells than K x the whole box
-        self.slab_box = ti.field(ti.i32, shape=(self.slabs, 6))
+        self.slab_box = make(ti.i32, (self.capacity, 6))
         # cells' number of slabs held in the tracked window [track[0], track[1]) (``track``), kept
         # by _add, so that ``occupied_fraction`` of that window reads one grid, not K of them
-        self.held = ti.field(ti.i32, shape=grid.shape)
+        self.held = make(ti.i32, grid.shape)
+        self._tree = builder.finalize()
         self.track_window = (0, 0)
         # Grid constants are baked into the kernels (they are fixed per instance).
         self._origin = tuple(float(v) for v in grid.origin)
@@ -79,10 +93,22 @@ class Occupancy:
         self.reset()
 
     # ------------------------------------------------------------------ host API
+    def destroy(self) -> None:
+        """Free the fields (the instance is unusable afterwards)."""
+        self._tree.destroy()
+
+    def use(self, slabs: int) -> None:
+        """Count over ``slabs`` (<= ``capacity``) slabs from now on, zeroed (``reset``)."""
+        if not 1 <= int(slabs) <= self.capacity:
+            raise ValueError(f"slabs {slabs}: expected 1 to the capacity {self.capacity}")
+        self.slabs = int(slabs)
+        self.track_window = (0, 0)
+        self.reset()
+
     def memory_bytes(self) -> int:
-        """Device bytes held: count grid + scratch + boxes + held slabs per cell."""
-        n = self.slabs * self.grid.cells
-        return n * self._count_itemsize + n + 8 * 4 + self.slabs * 6 * 4 + 4 * self.grid.cells
+        """Device bytes held: count grid + scratch + boxes + held slabs per cell (for ``capacity``)."""
+        n = self.capacity * self.grid.cells
+        return n * self._count_itemsize + n + 8 * 4 + self.capacity * 6 * 4 + 4 * self.grid.cells
 
     def reset(self) -> None:
         """Zero the counts and the scratch (the tracked window stays, with nothing held)."""
@@ -202,11 +228,11 @@ class Occupancy:
 
     def scratch_numpy(self) -> np.ndarray:
         """(K, nx, ny, nz) bool: the scratch."""
-        return self.scratch.to_numpy().astype(bool)
+        return self.scratch.to_numpy()[: self.slabs].astype(bool)
 
     def count_numpy(self) -> np.ndarray:
         """(K, nx, ny, nz) int32: agents marking each cell in each slab."""
-        return self.count.to_numpy().astype(np.int32)
+        return self.count.to_numpy()[: self.slabs].astype(np.int32)
 
     def forbidden(self, vertices, count, own: bool, slabs: tuple[int, int] | None = None) -> np.ndarray:
         """(C, K, P) bool: the cell holding vertex v of candidate c is marked by another agent in slab k.
@@ -271,7 +297,7 @@ class Occupancy:
     # one launch each (a field's to_numpy / from_numpy costs ~10 x more, and these run per mark)
     @ti.kernel
     def _empty_boxes(self):
-        for k in range(self.slabs):
+        for k in range(self.capacity):  # not self.slabs: ``use`` changes it, a kernel keeps its constants
             for a in ti.static(range(3)):
                 self.slab_box[k, 2 * a] = _BIG
                 self.slab_box[k, 2 * a + 1] = -1
@@ -316,7 +342,7 @@ class Occupancy:
                 if n > 1:
                     ds = (arcs[c, n - 1] - arcs[c, 0]) / (n - 1)
                 s = arcs[c, v]
-                k0 = self.slabs
+                k0 = self.capacity  # none yet
                 k1 = -1
                 for k in range(spans[c, 0], spans[c, 1] + 1):  # only where c's windows are not empty
                     if self._slab_active(win, c, k, s, ds):
@@ -457,15 +483,32 @@ def _spans(win: np.ndarray) -> np.ndarray:
     return np.stack([first, last], axis=1).astype(np.int32)
 
 
-@functools.lru_cache(maxsize=None)
-def _occupancy(grid: Grid, slabs: int) -> Occupancy:
-    return Occupancy(grid, slabs)
+_KEPT = 4  # grids whose count grid is kept for reuse (one plan at a time uses one)
+_kept: "collections.OrderedDict[Grid, Occupancy]" = collections.OrderedDict()
+
+
+def slab_capacity(slabs: int) -> int:
+    """``slabs`` rounded up to a quarter octave (at most 25 % more; 59 -> 64, 240 -> 256)."""
+    step = max(1, 1 << max(int(slabs).bit_length() - 3, 0))
+    return -(-int(slabs) // step) * step
 
 
 def occupancy_for(grid: Grid, slabs: int) -> Occupancy:
-    """The process's zeroed count grid for (``grid``, ``slabs``), shared by successive plans: Taichi
-    fields are never freed before ``ti.reset``, and each instance compiles its own kernels, so a
-    fresh one per plan grew the process without bound. One plan at a time uses it."""
-    occ = _occupancy(grid, int(slabs))
-    occ.reset()
+    """The process's zeroed count grid over ``slabs`` slabs of ``grid``, shared by successive plans.
+    Each instance compiles its own kernels, which stay in the process however the instance ends,
+    so one per grid serves every slab count up to its capacity; a plan over more slabs replaces it
+    by one of at least twice the capacity (the old one's fields are freed), and so do the grids
+    beyond the ``_KEPT`` most recently used. One per (grid, slab count) grew a sweep over horizons
+    by 4.7 MiB per plan of a small planar case, and a 3D sweep by 7-8 MiB. One plan at a time
+    uses it."""
+    occ = _kept.pop(grid, None)
+    if occ is None or occ.capacity < slabs:
+        capacity = slab_capacity(max(int(slabs), 2 * occ.capacity if occ is not None else 0))
+        if occ is not None:
+            occ.destroy()
+        occ = Occupancy(grid, int(slabs), capacity=capacity)
+    _kept[grid] = occ
+    while len(_kept) > _KEPT:
+        _kept.popitem(last=False)[1].destroy()
+    occ.use(int(slabs))
     return occ
