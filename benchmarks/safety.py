@@ -4,7 +4,10 @@ infeasible with a stated reason. A plan reported solved that fails verification 
 
 Cases: ``case(seed)`` draws a small planar scenario (``bench.scenarios.random_planar``: 4 m square,
 d_c = 0.2 m, v in [0.5, 1] m/s, deadline 20 s) with 2-4 agents, 32, 48 or 64 cells per axis and
-0-3 boxes, all from ``seed``. Methods: decentralized with information updates every tenth of the
+0-3 boxes, all from ``seed``. ``--kind city`` draws 3D ones instead (``city_case``: a 500 x 500 x 100 m
+city of 2-8 towers on 32 x 32 x 8 or 48 x 48 x 12 cells, 2-6 UAVs at 8-15 m/s with the climb
+limit, separation 10 m; some depart later, leave on arrival, hover (v_min = 0), declare a second
+goal candidate or get an emergency landing order). Methods: decentralized with information updates every tenth of the
 horizon, sequential, centralized. The planner's own status is judged (not ``cli.run_plan``'s, which
 turns a failed verification into "infeasible"): the verifier (``taichi_porous.verify``) reads the
 plan as JSON, as a user's tools would.
@@ -14,7 +17,7 @@ load, reported as ``warmup_seconds``); ``median_seconds`` (wall) and ``median_cp
 (process CPU, all threads: the figure that survives a shared machine) are over the timed cases,
 planner only. ``--verbose`` prints one line per case with the process's peak RSS.
 
-    python benchmarks/safety.py --count 200 [--json] [--methods decentralized,sequential]
+    python benchmarks/safety.py --count 200 [--kind planar|city] [--json] [--methods decentralized,sequential]
 
 Exit status 1 if any violation, unexplained infeasibility or error occurred.
 """
@@ -44,6 +47,42 @@ def case(seed: int) -> dict:
     doc = random_planar(int(rng.integers(2, 5)), seed=seed, cells=(cells, cells, 1), boxes=int(rng.integers(0, 4)))
     doc["name"] = f"safety-{seed}"
     return doc
+
+
+CITY_SHAPES = ((32, 32, 8), (48, 48, 12))
+
+
+def city_case(seed: int) -> dict:
+    """A random small 3D city scenario (TOML-equivalent dict), deterministic in ``seed``: departures,
+    arrivals, hovering, unknown goals and landing orders mixed in (module docstring)."""
+    from taichi_porous.bench.scenarios import random_city
+
+    rng = np.random.default_rng([seed, 0xC17E])
+    cells = CITY_SHAPES[int(rng.integers(len(CITY_SHAPES)))]
+    agents = int(rng.integers(2, 7))
+    doc = random_city(agents, seed=seed, cells=cells, size=(500.0, 500.0, 100.0), towers=int(rng.integers(2, 9)),
+                      departure_window=float(rng.choice([0.0, 20.0])),
+                      after_arrival=str(rng.choice(["hold", "remove"])))
+    fleet = doc["agents"]
+    if rng.random() < 0.3:
+        fleet[int(rng.integers(agents))]["v_min"] = 0.0  # a multicopter: may hover
+    if rng.random() < 0.3:  # the others know only two candidate goals of one UAV
+        a, b = (int(i) for i in rng.choice(agents, 2, replace=False))
+        fleet[a]["goal_candidates"] = [fleet[a]["goal"], fleet[b]["goal"]]
+    if rng.random() < 0.2:
+        a = fleet[int(rng.integers(agents))]
+        at = float(np.round(rng.uniform(a.get("start_time", 0.0) + 5.0, a["arrival_time"] - 5.0)))
+        if at > a.get("start_time", 0.0):
+            doc["events"] = [{"kind": "emergency_landing", "agent": a["id"], "at": at, "within": 30.0}]
+    doc["name"] = f"safety-city-{seed}"
+    return doc
+
+
+KIND = "planar"  # which cases: planar (``case``) or city (``city_case``), --kind
+
+
+def draw(seed: int) -> dict:
+    return city_case(seed) if KIND == "city" else case(seed)
 
 
 YIELD_TO = "priority"  # decentralized: whom an agent avoids (--yield-to)
@@ -88,7 +127,7 @@ def run_case(seed: int, method: str, doc: dict | None = None) -> Outcome:
     from taichi_porous import scenario as scenario_mod
     from taichi_porous import verify
 
-    s = scenario_mod.from_dict(doc or case(seed))
+    s = scenario_mod.from_dict(doc or draw(seed))
     planner = import_module(f"taichi_porous.planning.{method}").plan
     t0, c0 = time.perf_counter(), time.process_time()
     try:
@@ -109,9 +148,10 @@ def run_case(seed: int, method: str, doc: dict | None = None) -> Outcome:
 def warm_up(method: str) -> float:
     """Plan one case per grid shape (compile / cache load); returns the seconds taken."""
     t0 = time.perf_counter()
-    for cells in SHAPES:
-        seed = next(s for s in range(10_000) if case(s)["domain"]["cells"][0] == cells)
-        run_case(-1, method, case(seed))
+    shapes = [c[0] for c in CITY_SHAPES] if KIND == "city" else SHAPES
+    for cells in shapes:
+        seed = next(s for s in range(10_000) if draw(s)["domain"]["cells"][0] == cells)
+        run_case(-1, method, draw(seed))
     return time.perf_counter() - t0
 
 
@@ -138,6 +178,8 @@ def main(argv=None) -> int:
     ap.add_argument("--count", type=int, default=200, help="random scenarios (seeds start..start+count-1)")
     ap.add_argument("--start", type=int, default=0, help="first seed")
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--kind", default="planar", choices=["planar", "city"],
+                    help="small planar crossings (the paper's setting) or small 3D cities")
     ap.add_argument("--yield-to", default="priority", choices=["priority", "all"],
                     help="decentralized: avoid higher-priority agents' prediction sets only, or all (paper)")
     ap.add_argument("--arch", default="cpu", choices=["auto", "cpu", "cuda", "vulkan"])
@@ -149,13 +191,13 @@ def main(argv=None) -> int:
     if unknown or args.count < 1:
         ap.error(f"methods from {', '.join(METHODS)}; count >= 1")
 
-    global YIELD_TO
-    YIELD_TO = args.yield_to
+    global YIELD_TO, KIND
+    YIELD_TO, KIND = args.yield_to, args.kind
     from taichi_porous import runtime
 
     info = runtime.init(args.arch)
     seeds = range(args.start, args.start + args.count)
-    result = {"arch": info.arch, "threads": info.threads, "seeds": [seeds.start, seeds.stop - 1],
+    result = {"arch": info.arch, "threads": info.threads, "kind": KIND, "seeds": [seeds.start, seeds.stop - 1],
               "yield_to": YIELD_TO, "methods": {}}
     bad = []
     for method in methods:
@@ -178,7 +220,8 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result, indent=1))
     else:
-        print(f"{len(seeds)} random planar scenarios (seeds {seeds.start}..{seeds.stop - 1}), arch {info.arch}")
+        print(f"{len(seeds)} random {'3D city' if KIND == 'city' else 'planar'} scenarios "
+              f"(seeds {seeds.start}..{seeds.stop - 1}), arch {info.arch}")
         print(f"{'method':<14}{'solved':>8}{'infeas.':>9}{'violat.':>9}{'unexpl.':>9}{'errors':>8}"
               f"{'median s':>10}{'cpu s':>8}{'warmup s':>10}")
         nan = float("nan")

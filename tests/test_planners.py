@@ -272,3 +272,37 @@ def test_a_waiting_agent_gets_one_map_only_family_and_is_known_an_update_before_
     assert late.start_time > 60.0 and min(t for aid, t, *_ in tasks if aid == late.id) > 0.0
     report = verify.verify(s, result.plan)
     assert {c.name for c in report.checks if not c.ok} <= {"format"}, [c for c in report.checks if not c.ok]
+
+
+@pytest.mark.parametrize("method", ["decentralized", "sequential", "centralized"])
+def test_one_cruise_speed_is_an_answer_not_a_crash(method):
+    """v_min = v_max (a fixed cruise speed; the scenario format allows it): a sampled chord across a
+    bend is shorter than its arc, so no speed keeps every chord at v_min and under v_max. The plan
+    is infeasible with that reason (it was a ValueError from the speed-profile kernel)."""
+    agents = [{"id": f"a{i}", "start": [-1.5, y, 0], "goal": [1.5, -y, 0], "arrival_time": 12,
+               "v_min": 1.0, "v_max": 1.0, "omega_max": 1.5} for i, y in enumerate((0.6, -0.6))]
+    s = scenario.from_dict({"version": 1, "name": "cruise", "separation": 0.2, "time_step": 0.1,
+                            "domain": {"min": [-2, -1, 0], "max": [2, 1, 0], "cells": [64, 32, 1]},
+                            "agents": agents})
+    p, report, _ = run_plan(s, method, _planner_options(32, None, 0.1), None)
+    assert p.status == "infeasible" and not report.ok
+    assert p.failures and all("no admissible speed" in f["reason"] for f in p.failures), p.failures
+
+
+def test_landing_order_out_of_a_fixed_wing_reach_is_reported():
+    """A UAV that cannot fly slower than its climb limit (v_min 8 > climb_max 4 m/s) ordered to land:
+    it keeps its speeds and must glide to the point below it, which no candidate reaches within
+    the climb limit. Planning stops with that failure; it never keeps to its old path (whose end,
+    the old goal, the verifier rejects as the landing goal: a plan that was called solved) nor
+    flies below its v_min."""
+    s = scenario.from_dict({
+        "version": 1, "name": "glide", "separation": 10.0, "time_step": 0.5,
+        "domain": {"min": [0, 0, 0], "max": [400, 400, 100], "cells": [32, 32, 8]},
+        "agents": [{"id": "fw", "start": [40, 200, 60], "goal": [360, 200, 60], "arrival_time": 60,
+                    "v_min": 8.0, "v_max": 15.0, "omega_max": 0.6, "climb_max": 4.0}],
+        "events": [{"kind": "emergency_landing", "agent": "fw", "at": 10.0, "within": 30.0}]})
+    p, report, _ = run_plan(s, "decentralized", _planner_options(32, None, 0.1), None)
+    assert p.status == "infeasible"
+    (failure,) = [f for f in p.failures if f["agent"] == "fw"]
+    assert failure["time"] == 10.0 and "exceed the curvature or climb limit" in failure["reason"], failure
+    assert report.check("speed_min").ok and report.check("climb").ok

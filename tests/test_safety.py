@@ -83,3 +83,32 @@ def test_arrived_low_priority_agent_is_avoided(monkeypatch):
     monkeypatch.setattr(safety, "options", lambda s, m, base=safety.options: replace(base(s, m), slab_count=200))
     o = safety.run_case(52, "decentralized")
     assert o.kind in ("solved", "infeasible"), o.detail
+
+
+# Small 3D cities (``benchmarks/safety.py --kind city``): climb limits, later departures, hovering
+# UAVs, unknown goals and landing orders; a few seeds here, ``--kind city --count 100`` runs the set.
+CITY_SEEDS = (0, 4, 5, 10, 11)
+
+
+@pytest.mark.parametrize("method", safety.METHODS)
+def test_random_cities_solved_and_verified_or_infeasible_with_reason(method):
+    outcomes = [safety.run_case(seed, method, safety.city_case(seed)) for seed in CITY_SEEDS]
+    problems = [f"seed {o.seed}: {o.kind}: {o.detail}" for o in outcomes
+                if o.kind in ("violation", "unexplained", "error")]
+    assert not problems, "\n".join(problems)
+    assert any(o.kind == "solved" for o in outcomes)
+
+
+# Found by ``--kind city --count 100`` (12-20): each must end solved and verified or infeasible
+# with a reason
+CITY_REGRESSIONS = [
+    (6, "decentralized"),  # a fixed-wing (v_min > climb_max) ordered to land: its speeds were cut below v_min
+    # and the speed-profile kernel raised; past that, it kept to its old path and "arrived" there
+    (68, "decentralized"),  # a landing order after the UAV had arrived and left: the verifier's goal was NaN
+]
+
+
+@pytest.mark.parametrize("seed, method", CITY_REGRESSIONS, ids=[f"{m}-city-{seed}" for seed, m in CITY_REGRESSIONS])
+def test_city_regressions(seed, method):
+    o = safety.run_case(seed, method, safety.city_case(seed))
+    assert o.kind in ("solved", "infeasible"), o.detail

@@ -223,6 +223,19 @@ def test_emergency_landing_moves_goal_and_deadline():
     assert failing(V.verify(scn, plan_doc(t, {"ev": (late, arr)}))) == {"arrival"}  # lands at 8.7 s > 7 s
 
 
+def test_landing_order_to_a_uav_that_has_left():
+    """An order at t = 8 s (before its deadline, as the scenario format requires) to a UAV that
+    arrived at 5 s and left the airspace (``after_arrival = "remove"``) changes nothing: it made
+    the goal NaN, and a solved plan failed ``goal``."""
+    a = {"id": "ev", "start": [-1.5, 0.0, 2.0], "goal": [1.5, 0.0, 2.0], "v_min": 0.0, "omega_max": 20.0}
+    t = time_base(10.0, 0.1)
+    pos, arr = fly([a["start"], a["goal"]], t, 0.6)  # arrives at 5.0 s
+    pos[t > arr + 1e-9] = np.nan  # removed
+    scn = make_scenario([a], planar=False, after_arrival="remove",
+                        events=[{"kind": "emergency_landing", "agent": "ev", "at": 8.0, "within": 1.0}])
+    assert V.verify(scn, plan_doc(t, {"ev": (pos, arr)})).ok
+
+
 def test_format_problems_are_reported_not_raised():
     scn, t, agents = two_lanes()
     doc = plan_doc(t, agents)

@@ -103,12 +103,16 @@ def hard_end_slab(slabs, t_end: float, interval, horizon: float) -> int:
 def land(ctx: Context, agent, state: AgentState, event):
     """The agent after an emergency landing order at ``event.at``: its goal becomes the ground
     point below it, its deadline ``at + within``; descending, it flies no faster than its climb
-    limit. A hover-capable UAV (v_min = 0) first hovers long enough to turn onto the descent at
-    omega_max (its leg starts then, and it is in its prediction set meanwhile). In a planar problem
-    it stops where it is (returns None: it holds there)."""
+    limit (one whose v_min exceeds that limit keeps its speeds: it must glide down, and the point
+    below may then be out of its reach within the climb limit, which its failure says). A
+    hover-capable UAV (v_min = 0) first hovers long enough to turn onto the descent at omega_max
+    (its leg starts then, and it is in its prediction set meanwhile). In a planar problem it stops
+    where it is (returns None: it holds there)."""
     if ctx.grid.planar:
         return None
-    v_max = min(agent.v_max, agent.climb_max) if agent.climb_max else agent.v_max
+    v_max = agent.v_max
+    if agent.climb_max is not None and agent.climb_max >= agent.v_min:
+        v_max = min(agent.v_max, agent.climb_max)
     ground = (float(state.position[0]), float(state.position[1]), ctx.scenario.domain.min[2])
     start = event.at
     if agent.v_min == 0 and state.heading is not None:
@@ -147,8 +151,13 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
 
     for e, t_u in enumerate(epochs):
         t_end = epochs[e + 1] if e + 1 < len(epochs) else horizon
+        # agents ordered to land now: the rest of their last path leads to the old goal, so they
+        # never keep to it (without a landing plan, planning stops). An order to one that has
+        # arrived and left the airspace reaches nobody
+        landing = {ev.agent for ev in scenario.events if abs(round(ev.at / step) * step - t_u) < 1e-9
+                   and not (states[ev.agent].arrived and scenario.after_arrival == "remove")}
         for ev in scenario.events:
-            if abs(round(ev.at / step) * step - t_u) < 1e-9:
+            if ev.agent in landing:  # one order per agent (the scenario format)
                 k = next(i for i, a in enumerate(agents) if a.id == ev.agent)
                 landed = land(ctx, agents[k], states[ev.agent], ev)
                 if landed is None:
@@ -202,7 +211,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             else:
                 waiting[a.id] = (a, (sh, ow))
             shared[a.id], own[a.id] = sh, ow
-            if ow.size == 0 and states[a.id].airborne and pieces[a.id] and not states[a.id].arrived:
+            if ow.size == 0 and states[a.id].airborne and pieces[a.id] and not states[a.id].arrived \
+                    and a.id not in landing:
                 # no new candidate from its state (typically: none turns off its heading within the
                 # limits): it keeps flying the rest of its last path, which every agent can rebuild
                 # (the last choice is a function of shared information like the family it came from)
@@ -366,7 +376,6 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         clear_now, short_hold = set(), set()  # refused ids clear over this window; those held over it only
         t_look = min(t_end + (interval or 0.0), horizon)
         n_commit = int(round(t_end / step) - round(t_u / step)) + 1  # samples of a held trajectory up to t_end
-        landing = {ev.agent for ev in scenario.events if abs(round(ev.at / step) * step - t_u) < 1e-9}
         first_slab = ctx.slabs.index(t_u)
         reorders = 0
         for _ in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
@@ -490,7 +499,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     shrunk = True
                     above = active[:next(i for i, a in enumerate(active) if a.id == blocked) + 1]
                     narrowed = [a for a in above if states[a.id].airborne and not states[a.id].arrived
-                                and pieces[a.id] and a.id not in continued and a.id not in kept]
+                                and pieces[a.id] and a.id not in continued and a.id not in kept
+                                and a.id not in landing]
                     if not narrowed:
                         break
                     for a in narrowed:
