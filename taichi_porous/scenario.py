@@ -134,8 +134,9 @@ class Scenario:
 
     @property
     def horizon(self) -> float:
-        """Latest deadline (s): the end of the plan's time base."""
-        return max(a.arrival_time for a in self.agents)
+        """Latest deadline (s), an emergency landing's (``at + within``) included: the end of the
+        plan's time base."""
+        return max([a.arrival_time for a in self.agents] + [e.at + e.within for e in self.events])
 
     def agent(self, agent_id: str) -> Agent:
         for a in self.agents:

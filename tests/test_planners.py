@@ -289,20 +289,38 @@ def test_one_cruise_speed_is_an_answer_not_a_crash(method):
     assert p.failures and all("no admissible speed" in f["reason"] for f in p.failures), p.failures
 
 
+def _landing(v_min, arrival_time, at, within):
+    """One UAV flying 320 m east at 60 m over a 400 x 400 x 100 m box, ordered to land at ``at``."""
+    return scenario.from_dict({
+        "version": 1, "name": "landing", "separation": 10.0, "time_step": 0.5,
+        "domain": {"min": [0, 0, 0], "max": [400, 400, 100], "cells": [32, 32, 8]},
+        "agents": [{"id": "u", "start": [40, 200, 60], "goal": [360, 200, 60], "arrival_time": arrival_time,
+                    "v_min": v_min, "v_max": 15.0, "omega_max": 0.6, "climb_max": 4.0}],
+        "events": [{"kind": "emergency_landing", "agent": "u", "at": at, "within": within}]})
+
+
 def test_landing_order_out_of_a_fixed_wing_reach_is_reported():
     """A UAV that cannot fly slower than its climb limit (v_min 8 > climb_max 4 m/s) ordered to land:
     it keeps its speeds and must glide to the point below it, which no candidate reaches within
     the climb limit. Planning stops with that failure; it never keeps to its old path (whose end,
     the old goal, the verifier rejects as the landing goal: a plan that was called solved) nor
     flies below its v_min."""
-    s = scenario.from_dict({
-        "version": 1, "name": "glide", "separation": 10.0, "time_step": 0.5,
-        "domain": {"min": [0, 0, 0], "max": [400, 400, 100], "cells": [32, 32, 8]},
-        "agents": [{"id": "fw", "start": [40, 200, 60], "goal": [360, 200, 60], "arrival_time": 60,
-                    "v_min": 8.0, "v_max": 15.0, "omega_max": 0.6, "climb_max": 4.0}],
-        "events": [{"kind": "emergency_landing", "agent": "fw", "at": 10.0, "within": 30.0}]})
+    s = _landing(8.0, 60, 10.0, 30.0)
     p, report, _ = run_plan(s, "decentralized", _planner_options(32, None, 0.1), None)
     assert p.status == "infeasible"
-    (failure,) = [f for f in p.failures if f["agent"] == "fw"]
+    (failure,) = [f for f in p.failures if f["agent"] == "u"]
     assert failure["time"] == 10.0 and "exceed the curvature or climb limit" in failure["reason"], failure
     assert report.check("speed_min").ok and report.check("climb").ok
+
+
+def test_landing_deadline_past_every_arrival_time_is_planned():
+    """A hover-capable UAV ordered at 12 s to land within 40 s, in a scenario whose latest arrival
+    time is 26 s: its turn onto the descent and the 60 m down at the 4 m/s climb limit cannot end
+    by 26 s, and the plan's time base used to end there (infeasible: "did not reach its goal by
+    the horizon"). The time base now runs to the landing deadline."""
+    s = _landing(0.0, 26, 12.0, 40.0)
+    assert s.horizon == 52.0
+    p, report, _ = run_plan(s, "decentralized", _planner_options(32, None, 0.1), None)
+    assert p.status == "solved" and report.ok, (p.failures, verify.format_report(report))
+    lander = p.agent("u")
+    assert lander.positions[-1, 2] == pytest.approx(0.0) and 26.0 < lander.arrived_at <= 52.0

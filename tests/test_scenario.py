@@ -143,6 +143,9 @@ def test_planar_values(tmp_path):
     assert s.obstacles == (Box((-0.3, -0.3, 9.0), (0.3, 0.3, 9.0)), Cylinder((1.0, 0.5), 0.2))
     assert s.events == (EmergencyLanding("blue", 5.0, 7.0),)
     assert s.horizon == 25.0 and s.agent("blue") is blue
+    # a landing deadline past every arrival time extends the plan's time base to it
+    late = dataclasses.replace(s, events=(EmergencyLanding("blue", 20.0, 9.5),))
+    assert late.horizon == 29.5
     with pytest.raises(KeyError):
         s.agent("green")
     assert s.resolved_goal_tolerance() == 0.01
