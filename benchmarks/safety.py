@@ -4,10 +4,12 @@ infeasible with a stated reason. A plan reported solved that fails verification 
 
 Cases: ``case(seed)`` draws a small planar scenario (``bench.scenarios.random_planar``: 4 m square,
 d_c = 0.2 m, v in [0.5, 1] m/s, deadline 20 s) with 2-4 agents, 32, 48 or 64 cells per axis and
-0-3 boxes, all from ``seed``. ``--kind city`` draws 3D ones instead (``city_case``: a 500 x 500 x 100 m
-city of 2-8 towers on 32 x 32 x 8 or 48 x 48 x 12 cells, 2-6 UAVs at 8-15 m/s with the climb
-limit, separation 10 m; some depart later, leave on arrival, hover (v_min = 0), declare a second
-goal candidate or get an emergency landing order). Methods: decentralized with information updates every tenth of the
+0-3 boxes, all from ``seed``. ``--kind mixed`` mixes in hovering UAVs, second goal candidates,
+landing orders, later departures and leaving on arrival (``mixed_case``). ``--kind city`` draws
+3D ones instead (``city_case``: a 500 x 500 x 100 m city of 2-8 towers on 32 x 32 x 8 or 48 x 48
+x 12 cells, 2-6 UAVs at 8-15 m/s with the climb limit, separation 10 m; some depart later, leave
+on arrival, hover (v_min = 0), declare a second goal candidate or get an emergency landing
+order). Methods: decentralized with information updates every tenth of the
 horizon, sequential, centralized. The planner's own status is judged (not ``cli.run_plan``'s, which
 turns a failed verification into "infeasible"): the verifier (``taichi_porous.verify``) reads the
 plan as JSON, as a user's tools would.
@@ -17,7 +19,7 @@ load, reported as ``warmup_seconds``); ``median_seconds`` (wall) and ``median_cp
 (process CPU, all threads: the figure that survives a shared machine) are over the timed cases,
 planner only. ``--verbose`` prints one line per case with the process's peak RSS.
 
-    python benchmarks/safety.py --count 200 [--kind planar|city] [--json] [--methods decentralized,sequential]
+    python benchmarks/safety.py --count 200 [--kind planar|mixed|city] [--json] [--methods decentralized,sequential]
 
 Exit status 1 if any violation, unexplained infeasibility or error occurred.
 """
@@ -78,11 +80,36 @@ def city_case(seed: int) -> dict:
     return doc
 
 
-KIND = "planar"  # which cases: planar (``case``) or city (``city_case``), --kind
+def mixed_case(seed: int) -> dict:
+    """``case(seed)`` with what the paper's crossings lack, deterministic in ``seed``: a hovering
+    UAV, a second goal candidate, a landing order, later departures, leaving on arrival."""
+    doc = case(seed)
+    rng = np.random.default_rng([seed, 0x2D])
+    fleet = doc["agents"]
+    n = len(fleet)
+    if rng.random() < 0.4:
+        fleet[int(rng.integers(n))]["v_min"] = 0.0
+    if rng.random() < 0.4:
+        a, b = (int(i) for i in rng.choice(n, 2, replace=False))
+        fleet[a]["goal_candidates"] = [fleet[a]["goal"], fleet[b]["goal"]]
+    if rng.random() < 0.4:
+        a = fleet[int(rng.integers(n))]
+        at = float(np.round(rng.uniform(a.get("start_time", 0.0) + 1.0, a["arrival_time"] - 1.0), 1))
+        doc["events"] = [{"kind": "emergency_landing", "agent": a["id"], "at": at, "within": 5.0}]
+    if rng.random() < 0.5:
+        doc["after_arrival"] = "remove"
+    if rng.random() < 0.4:
+        for a in fleet[1:]:
+            a["start_time"] = float(np.round(rng.uniform(0, 3), 1))
+    doc["name"] = f"safety-mixed-{seed}"
+    return doc
+
+
+KIND = "planar"  # which cases, --kind: planar (``case``), mixed (``mixed_case``) or city (``city_case``)
 
 
 def draw(seed: int) -> dict:
-    return city_case(seed) if KIND == "city" else case(seed)
+    return {"city": city_case, "mixed": mixed_case}.get(KIND, case)(seed)
 
 
 YIELD_TO = "priority"  # decentralized: whom an agent avoids (--yield-to)
@@ -178,8 +205,9 @@ def main(argv=None) -> int:
     ap.add_argument("--count", type=int, default=200, help="random scenarios (seeds start..start+count-1)")
     ap.add_argument("--start", type=int, default=0, help="first seed")
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--kind", default="planar", choices=["planar", "city"],
-                    help="small planar crossings (the paper's setting) or small 3D cities")
+    ap.add_argument("--kind", default="planar", choices=["planar", "mixed", "city"],
+                    help="small planar crossings (the paper's setting), the same with hovering, unknown goals, "
+                         "landing orders and departures mixed in, or small 3D cities")
     ap.add_argument("--yield-to", default="priority", choices=["priority", "all"],
                     help="decentralized: avoid higher-priority agents' prediction sets only, or all (paper)")
     ap.add_argument("--arch", default="cpu", choices=["auto", "cpu", "cuda", "vulkan"])
@@ -220,7 +248,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result, indent=1))
     else:
-        print(f"{len(seeds)} random {'3D city' if KIND == 'city' else 'planar'} scenarios "
+        print(f"{len(seeds)} random {dict(city='3D city', mixed='mixed planar').get(KIND, 'planar')} scenarios "
               f"(seeds {seeds.start}..{seeds.stop - 1}), arch {info.arch}")
         print(f"{'method':<14}{'solved':>8}{'infeas.':>9}{'violat.':>9}{'unexpl.':>9}{'errors':>8}"
               f"{'median s':>10}{'cpu s':>8}{'warmup s':>10}")

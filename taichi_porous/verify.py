@@ -378,9 +378,9 @@ def _check_start(m: _Motion) -> Check:
 def _targets(scn: Scenario, m: _Motion) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) goals and (N,) deadlines after events: an emergency landing at ``at`` makes the agent's
     goal the ground point below its position then (domain min z; in a planar problem the plane is
-    the ground, so the point itself) with deadline ``at + within``. An order to a UAV that has
-    arrived and left the airspace (``after_arrival = "remove"``) before ``at`` changes nothing.
-    Later events override earlier."""
+    the ground, so the point itself) with deadline ``at + within``. An order to a UAV that arrived
+    and left the airspace (``after_arrival = "remove"``) before ``at`` changes nothing (one that
+    arrives at ``at`` is still there). Later events override earlier."""
     goal = np.array([a.goal for a in m.agents], float).reshape(-1, 3)
     deadline = np.array([a.arrival_time for a in m.agents], float)
     index = {a.id: i for i, a in enumerate(m.agents)}
@@ -388,7 +388,7 @@ def _targets(scn: Scenario, m: _Motion) -> tuple[np.ndarray, np.ndarray]:
         i = index.get(ev.agent)
         if i is None:
             continue
-        if scn.after_arrival == "remove" and m.arrived[i] <= ev.at + m.tol_t:
+        if scn.after_arrival == "remove" and m.arrived[i] < ev.at - m.tol_t:
             continue  # gone (a NaN arrival compares False)
         p = m.at(np.full(len(m.agents), ev.at))[i]
         goal[i] = (p[0], p[1], scn.domain.min[2])

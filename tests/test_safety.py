@@ -112,3 +112,28 @@ CITY_REGRESSIONS = [
 def test_city_regressions(seed, method):
     o = safety.run_case(seed, method, safety.city_case(seed))
     assert o.kind in ("solved", "infeasible"), o.detail
+
+
+# Planar crossings with hovering, unknown goals, landing orders, departures and leaving on arrival
+# mixed in (``--kind mixed``); found by ``--kind mixed`` (12-20), each solved and verified now
+MIXED_REGRESSIONS = [
+    60,  # a planar landing order (the UAV stops where it is) and leaving on arrival: the verifier took
+    # the UAV, which "arrived" at the order's time, for gone, and judged its old goal
+    123,  # a planar landing order to a UAV holding at its goal: its arrival time became the order's,
+    # leaving null rows between the two
+]
+
+
+@pytest.mark.parametrize("seed", MIXED_REGRESSIONS)
+def test_mixed_regressions(seed):
+    o = safety.run_case(seed, "decentralized", safety.mixed_case(seed))
+    assert o.kind == "solved", o.detail
+
+
+@pytest.mark.parametrize("method", safety.METHODS)
+def test_random_mixed_crossings_solved_and_verified_or_infeasible_with_reason(method):
+    outcomes = [safety.run_case(seed, method, safety.mixed_case(seed)) for seed in range(10)]
+    problems = [f"seed {o.seed}: {o.kind}: {o.detail}" for o in outcomes
+                if o.kind in ("violation", "unexplained", "error")]
+    assert not problems, "\n".join(problems)
+    assert any(o.kind == "solved" for o in outcomes)

@@ -226,7 +226,7 @@ def test_emergency_landing_moves_goal_and_deadline():
 def test_landing_order_to_a_uav_that_has_left():
     """An order at t = 8 s (before its deadline, as the scenario format requires) to a UAV that
     arrived at 5 s and left the airspace (``after_arrival = "remove"``) changes nothing: it made
-    the goal NaN, and a solved plan failed ``goal``."""
+    the goal NaN, and a solved plan failed ``goal``. One arriving at the order's time is not gone."""
     a = {"id": "ev", "start": [-1.5, 0.0, 2.0], "goal": [1.5, 0.0, 2.0], "v_min": 0.0, "omega_max": 20.0}
     t = time_base(10.0, 0.1)
     pos, arr = fly([a["start"], a["goal"]], t, 0.6)  # arrives at 5.0 s
@@ -234,6 +234,15 @@ def test_landing_order_to_a_uav_that_has_left():
     scn = make_scenario([a], planar=False, after_arrival="remove",
                         events=[{"kind": "emergency_landing", "agent": "ev", "at": 8.0, "within": 1.0}])
     assert V.verify(scn, plan_doc(t, {"ev": (pos, arr)})).ok
+    # one that arrives at the order's time is still there: in a planar problem it lands (stops)
+    # where it is, and that is its goal (the first form of the rule took it for gone)
+    flat = {**a, "start": [-1.5, 0.0, 0.0], "goal": [1.5, 0.0, 0.0]}
+    stop = make_scenario([flat], after_arrival="remove",
+                         events=[{"kind": "emergency_landing", "agent": "ev", "at": 2.0, "within": 1.0}])
+    pos, _ = fly([flat["start"], flat["goal"]], t, 0.6)
+    pos[t > 2.0 + 1e-9] = np.nan  # stopped at 2 s (-0.3, 0, 0), then removed
+    rep = V.verify(stop, plan_doc(t, {"ev": (pos, 2.0)}))
+    assert rep.ok, V.format_report(rep)
 
 
 def test_format_problems_are_reported_not_raised():

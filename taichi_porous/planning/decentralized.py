@@ -152,16 +152,18 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     for e, t_u in enumerate(epochs):
         t_end = epochs[e + 1] if e + 1 < len(epochs) else horizon
         # agents ordered to land now: the rest of their last path leads to the old goal, so they
-        # never keep to it (without a landing plan, planning stops). An order to one that has
-        # arrived and left the airspace reaches nobody
+        # never keep to it (without a landing plan, planning stops). An order to one that arrived
+        # and left the airspace before now reaches nobody (one arriving now is still there)
         landing = {ev.agent for ev in scenario.events if abs(round(ev.at / step) * step - t_u) < 1e-9
-                   and not (states[ev.agent].arrived and scenario.after_arrival == "remove")}
+                   and not (states[ev.agent].arrived and scenario.after_arrival == "remove"
+                            and states[ev.agent].arrived_at < t_u - 1e-9)}
         for ev in scenario.events:
             if ev.agent in landing:  # one order per agent (the scenario format)
                 k = next(i for i, a in enumerate(agents) if a.id == ev.agent)
                 landed = land(ctx, agents[k], states[ev.agent], ev)
-                if landed is None:
-                    states[ev.agent].arrived, states[ev.agent].arrived_at = True, t_u
+                if landed is None:  # it stops where it is: one holding at its goal is there already
+                    if not states[ev.agent].arrived:
+                        states[ev.agent].arrived, states[ev.agent].arrived_at = True, t_u
                 else:
                     agents[k] = landed
                     states[ev.agent].arrived = False
