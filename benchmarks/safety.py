@@ -54,6 +54,25 @@ def case(seed: int) -> dict:
 CITY_SHAPES = ((32, 32, 8), (48, 48, 12))
 
 
+def _mix_in(doc: dict, rng, hover: float, goals: float, landing: float, lead: float, within: float,
+            decimals: int) -> None:
+    """With these probabilities, one UAV of ``doc`` may hover (v_min = 0), the others know only two
+    candidate goals of one, and one gets an emergency landing order at a time at least ``lead`` s
+    into its flight and before its deadline (rounded to ``decimals``), to land within ``within`` s."""
+    fleet = doc["agents"]
+    n = len(fleet)
+    if rng.random() < hover:
+        fleet[int(rng.integers(n))]["v_min"] = 0.0  # a multicopter
+    if rng.random() < goals:
+        a, b = (int(i) for i in rng.choice(n, 2, replace=False))
+        fleet[a]["goal_candidates"] = [fleet[a]["goal"], fleet[b]["goal"]]
+    if rng.random() < landing:
+        a = fleet[int(rng.integers(n))]
+        at = float(np.round(rng.uniform(a.get("start_time", 0.0) + lead, a["arrival_time"] - lead), decimals))
+        if at > a.get("start_time", 0.0):
+            doc["events"] = [{"kind": "emergency_landing", "agent": a["id"], "at": at, "within": within}]
+
+
 def city_case(seed: int) -> dict:
     """A random small 3D city scenario (TOML-equivalent dict), deterministic in ``seed``: departures,
     arrivals, hovering, unknown goals and landing orders mixed in (module docstring)."""
@@ -65,17 +84,7 @@ def city_case(seed: int) -> dict:
     doc = random_city(agents, seed=seed, cells=cells, size=(500.0, 500.0, 100.0), towers=int(rng.integers(2, 9)),
                       departure_window=float(rng.choice([0.0, 20.0])),
                       after_arrival=str(rng.choice(["hold", "remove"])))
-    fleet = doc["agents"]
-    if rng.random() < 0.3:
-        fleet[int(rng.integers(agents))]["v_min"] = 0.0  # a multicopter: may hover
-    if rng.random() < 0.3:  # the others know only two candidate goals of one UAV
-        a, b = (int(i) for i in rng.choice(agents, 2, replace=False))
-        fleet[a]["goal_candidates"] = [fleet[a]["goal"], fleet[b]["goal"]]
-    if rng.random() < 0.2:
-        a = fleet[int(rng.integers(agents))]
-        at = float(np.round(rng.uniform(a.get("start_time", 0.0) + 5.0, a["arrival_time"] - 5.0)))
-        if at > a.get("start_time", 0.0):
-            doc["events"] = [{"kind": "emergency_landing", "agent": a["id"], "at": at, "within": 30.0}]
+    _mix_in(doc, rng, hover=0.3, goals=0.3, landing=0.2, lead=5.0, within=30.0, decimals=0)
     doc["name"] = f"safety-city-{seed}"
     return doc
 
@@ -85,31 +94,24 @@ def mixed_case(seed: int) -> dict:
     UAV, a second goal candidate, a landing order, later departures, leaving on arrival."""
     doc = case(seed)
     rng = np.random.default_rng([seed, 0x2D])
-    fleet = doc["agents"]
-    n = len(fleet)
-    if rng.random() < 0.4:
-        fleet[int(rng.integers(n))]["v_min"] = 0.0
-    if rng.random() < 0.4:
-        a, b = (int(i) for i in rng.choice(n, 2, replace=False))
-        fleet[a]["goal_candidates"] = [fleet[a]["goal"], fleet[b]["goal"]]
-    if rng.random() < 0.4:
-        a = fleet[int(rng.integers(n))]
-        at = float(np.round(rng.uniform(a.get("start_time", 0.0) + 1.0, a["arrival_time"] - 1.0), 1))
-        doc["events"] = [{"kind": "emergency_landing", "agent": a["id"], "at": at, "within": 5.0}]
+    _mix_in(doc, rng, hover=0.4, goals=0.4, landing=0.4, lead=1.0, within=5.0, decimals=1)
     if rng.random() < 0.5:
         doc["after_arrival"] = "remove"
     if rng.random() < 0.4:
-        for a in fleet[1:]:
+        for a in doc["agents"][1:]:
             a["start_time"] = float(np.round(rng.uniform(0, 3), 1))
     doc["name"] = f"safety-mixed-{seed}"
     return doc
 
 
-KIND = "planar"  # which cases, --kind: planar (``case``), mixed (``mixed_case``) or city (``city_case``)
+# --kind: (cases, what they are, the grid sizes warm_up compiles for)
+CASES = {"planar": (case, "planar", SHAPES), "mixed": (mixed_case, "mixed planar", SHAPES),
+         "city": (city_case, "3D city", tuple(c[0] for c in CITY_SHAPES))}
+KIND = "planar"
 
 
 def draw(seed: int) -> dict:
-    return {"city": city_case, "mixed": mixed_case}.get(KIND, case)(seed)
+    return CASES[KIND][0](seed)
 
 
 YIELD_TO = "priority"  # decentralized: whom an agent avoids (--yield-to)
@@ -175,8 +177,7 @@ def run_case(seed: int, method: str, doc: dict | None = None) -> Outcome:
 def warm_up(method: str) -> float:
     """Plan one case per grid shape (compile / cache load); returns the seconds taken."""
     t0 = time.perf_counter()
-    shapes = [c[0] for c in CITY_SHAPES] if KIND == "city" else SHAPES
-    for cells in shapes:
+    for cells in CASES[KIND][2]:
         seed = next(s for s in range(10_000) if draw(s)["domain"]["cells"][0] == cells)
         run_case(-1, method, draw(seed))
     return time.perf_counter() - t0
@@ -205,7 +206,7 @@ def main(argv=None) -> int:
     ap.add_argument("--count", type=int, default=200, help="random scenarios (seeds start..start+count-1)")
     ap.add_argument("--start", type=int, default=0, help="first seed")
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--kind", default="planar", choices=["planar", "mixed", "city"],
+    ap.add_argument("--kind", default="planar", choices=list(CASES),
                     help="small planar crossings (the paper's setting), the same with hovering, unknown goals, "
                          "landing orders and departures mixed in, or small 3D cities")
     ap.add_argument("--yield-to", default="priority", choices=["priority", "all"],
@@ -248,7 +249,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result, indent=1))
     else:
-        print(f"{len(seeds)} random {dict(city='3D city', mixed='mixed planar').get(KIND, 'planar')} scenarios "
+        print(f"{len(seeds)} random {CASES[KIND][1]} scenarios "
               f"(seeds {seeds.start}..{seeds.stop - 1}), arch {info.arch}")
         print(f"{'method':<14}{'solved':>8}{'infeas.':>9}{'violat.':>9}{'unexpl.':>9}{'errors':>8}"
               f"{'median s':>10}{'cpu s':>8}{'warmup s':>10}")

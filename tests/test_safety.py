@@ -25,6 +25,11 @@ SEEDS = range(30)
 FLOOR = {"decentralized": 0.25, "sequential": 0.5, "centralized": 0.45}
 
 
+def _problems(outcomes) -> list[str]:
+    """What a sweep must not hold: violations, unexplained infeasibility, errors."""
+    return [f"seed {o.seed}: {o.kind}: {o.detail}" for o in outcomes if o.kind in ("violation", "unexplained", "error")]
+
+
 @pytest.mark.parametrize("method", safety.METHODS)
 def test_random_scenarios_solved_and_verified_or_infeasible_with_reason(method):
     outcomes = [safety.run_case(seed, method) for seed in SEEDS]
@@ -32,8 +37,7 @@ def test_random_scenarios_solved_and_verified_or_infeasible_with_reason(method):
     print(f"\n{method}: solved {s['solved_fraction']:.0%}, infeasible with reason {s['infeasible_fraction']:.0%}, "
           f"violations {s['violations']}, unexplained {s['unexplained']}, errors {s['errors']}, "
           f"median {s['median_seconds'] or float('nan'):.2f} s ({len(outcomes)} scenarios)")
-    problems = [f"seed {o.seed}: {o.kind}: {o.detail}" for o in outcomes
-                if o.kind in ("violation", "unexplained", "error")]
+    problems = _problems(outcomes)
     assert not problems, "\n".join(problems)
     assert s["solved_fraction"] >= FLOOR[method], s
 
@@ -93,8 +97,7 @@ CITY_SEEDS = (0, 4, 5, 10, 11)
 @pytest.mark.parametrize("method", safety.METHODS)
 def test_random_cities_solved_and_verified_or_infeasible_with_reason(method):
     outcomes = [safety.run_case(seed, method, safety.city_case(seed)) for seed in CITY_SEEDS]
-    problems = [f"seed {o.seed}: {o.kind}: {o.detail}" for o in outcomes
-                if o.kind in ("violation", "unexplained", "error")]
+    problems = _problems(outcomes)
     assert not problems, "\n".join(problems)
     assert any(o.kind == "solved" for o in outcomes)
 
@@ -133,7 +136,6 @@ def test_mixed_regressions(seed):
 @pytest.mark.parametrize("method", safety.METHODS)
 def test_random_mixed_crossings_solved_and_verified_or_infeasible_with_reason(method):
     outcomes = [safety.run_case(seed, method, safety.mixed_case(seed)) for seed in range(10)]
-    problems = [f"seed {o.seed}: {o.kind}: {o.detail}" for o in outcomes
-                if o.kind in ("violation", "unexplained", "error")]
+    problems = _problems(outcomes)
     assert not problems, "\n".join(problems)
     assert any(o.kind == "solved" for o in outcomes)

@@ -506,9 +506,10 @@ def occupancy_for(grid: Grid, slabs: int) -> Occupancy:
         capacity = slab_capacity(max(int(slabs), 2 * occ.capacity if occ is not None else 0))
         if occ is not None:
             occ.destroy()
-        occ = Occupancy(grid, int(slabs), capacity=capacity)
+        occ = Occupancy(grid, int(slabs), capacity=capacity)  # zeroed already
+    else:
+        occ.use(int(slabs))
     _kept[grid] = occ
     while len(_kept) > _KEPT:
         _kept.popitem(last=False)[1].destroy()
-    occ.use(int(slabs))
     return occ
