@@ -261,10 +261,10 @@ def choose(ctx: Context, agent: Agent, state: AgentState, fam: Family, forbidden
     v_floor = chord_speed_floor(agent, ctx.scenario.time_step, float(fam.arc_step.max()) * hi_stretch)
     if v_floor / lo_stretch > agent.v_max / hi_stretch:
         # typically v_min = v_max (one cruise speed): no index speed keeps every chord within both
-        return None, (f"no admissible speed on the {fam.size} candidates: keeping every sampled chord "
-                      f"({ctx.scenario.time_step:g} s) at v_min = {agent.v_min:g} m/s across their bends needs a "
-                      f"path speed of {v_floor:.6g} m/s (vertex spacing {lo_stretch:.6f} to {hi_stretch:.6f} arc "
-                      f"steps), above v_max = {agent.v_max:g} m/s (one cruise speed needs v_min a little below v_max)")
+        return None, (f"no admissible speed on the {fam.size} candidates: none keeps every sampled chord "
+                      f"({ctx.scenario.time_step:g} s) within [v_min, v_max] = [{agent.v_min:g}, {agent.v_max:g}] "
+                      f"m/s, a chord across a bend being shorter than the arc (the least path speed that keeps "
+                      f"the chords at v_min: {v_floor:.6g} m/s); one cruise speed needs v_min a little below v_max")
     with ctx.timer.phase("speed_profiles"):
         prof = sp.speed_profiles(forbidden, np.full(fam.size, p, np.int32), fam.arc_step.astype(np.float32),
                                  times, slab_of_step, v_floor / lo_stretch, agent.v_max / hi_stretch,
