@@ -470,20 +470,20 @@ def bench():
 @bench.command(name="solve")
 @click.option("--n", type=click.IntRange(8, 512), default=128, show_default=True)
 @click.option("--repeats", type=click.IntRange(1, 50), default=5, show_default=True)
-@click.option("--serial-n", type=click.IntRange(0, 128), default=40, show_default=True,
-              help="Cells per axis of the serial-iteration MGPCG against the stepped one (0: skip).")
+@click.option("--fused-n", type=click.IntRange(0, 128), default=40, show_default=True,
+              help="Cells per axis of the fused-iteration MGPCG against the stepped one (0: skip).")
 @click.option("--rows-problems", type=click.IntRange(0, 100), default=12, show_default=True,
               help="Agents of bench plan's city whose fields are solved with line relaxation and with the point smoother (0: skip).")
 @click.option("--json", "as_json", is_flag=True)
 @ARCH
-def bench_solve(n, repeats, serial_n, rows_problems, as_json, arch):
+def bench_solve(n, repeats, fused_n, rows_problems, as_json, arch):
     """MGPCG on an n^3 kappa-contrast-1e4 problem vs scipy CG and pyamg; smoother bandwidth; on a
     planning field's size, whole MGPCG iterations per launch vs a launch per step; on bench plan's
     city fields (flat cells), line relaxation vs the point smoother."""
     _init(arch)
     from .bench import solve
 
-    r = solve.run(n=n, repeats=repeats, serial_n=serial_n or None, rows_problems=rows_problems)
+    r = solve.run(n=n, repeats=repeats, fused_n=fused_n or None, rows_problems=rows_problems)
     click.echo(_json(r, indent=None if as_json else 2))
 
 

@@ -182,7 +182,7 @@ def test_line_relaxation_beats_the_point_smoother_on_flat_cells(monkeypatch):
 def test_fused_small_levels_match_launches_per_level(planar):
     """The one-launch cycle of the small levels (W visits included), and of the whole hierarchy,
     does what the launches per level do: the same iterations and the same solution up to float32
-    rounding; so do whole MGPCG iterations in one launch."""
+    rounding; so do whole MGPCG iterations in one launch, split between the threads."""
     grid, kappa, dirichlet = ref.obstacle_problem(96 if planar else 40, planar=planar)
     solver = poisson.solver_for(grid)
     mg = poisson._workspace(grid.ndim, solver.cells).mg
@@ -203,29 +203,71 @@ def test_fused_small_levels_match_launches_per_level(planar):
         assert np.abs(f.u - per_level.u).max() <= 1e-6
     # whole MGPCG iterations in one launch (the default here) against a launch per vector step
     # around the same one-launch cycle: the same operations, their sums in another order
-    assert solver.serial_iterations()
-    solver.mg_serial_pcg = False
+    assert solver.fused_iterations()
+    solver.mg_fused_pcg = False
     try:
-        assert not solver.serial_iterations()
+        assert not solver.fused_iterations()
         stepped = solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-8)
     finally:
-        solver.mg_serial_pcg = True
-    serial = results[0]
-    assert serial.iterations == stepped.iterations
-    np.testing.assert_allclose(serial.residual_history, stepped.residual_history, rtol=1e-5, atol=1e-14)
-    assert np.abs(serial.u - stepped.u).max() <= 1e-10
+        solver.mg_fused_pcg = True
+    one_launch = results[0]
+    assert one_launch.iterations == stepped.iterations
+    np.testing.assert_allclose(one_launch.residual_history, stepped.residual_history, rtol=1e-5, atol=1e-14)
+    assert np.abs(one_launch.u - stepped.u).max() <= 1e-10
 
 
-def test_bench_solve_times_serial_iterations_against_stepped_ones_on_one_problem():
+_ONE_THREAD_SOLVE = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from taichi_porous import runtime
+    runtime.init(arch="cpu", threads=1)
+    from taichi_porous.bench import reference as ref
+    from taichi_porous.kernels import poisson
+    for n, planar in ((40, False), (96, True)):
+        grid, kappa, dirichlet = ref.obstacle_problem(n, planar=planar)
+        solver = poisson.solver_for(grid)
+        assert solver.fused_iterations()
+        res = solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-8)
+        np.save(f"{sys.argv[1]}/{n}.npy", res.u)
+""")
+
+
+def test_fused_iterations_give_the_same_bits_on_one_thread_as_on_all(tmp_path):
+    """The fused MGPCG splits each step between the threads that run it, in fixed parts whose sums
+    are added in order: one thread (a worker process of the processes engine) and every thread of
+    this process give the same solution bit for bit, the one thread doing every part itself."""
+    out = subprocess.run([sys.executable, "-c", _ONE_THREAD_SOLVE, str(tmp_path)], capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for n, planar in ((40, False), (96, True)):
+        grid, kappa, dirichlet = ref.obstacle_problem(n, planar=planar)
+        u = poisson.solver_for(grid).solve(kappa, dirichlet, method="mgpcg", tol=1e-8).u
+        assert np.array_equal(u, np.load(tmp_path / f"{n}.npy"))
+
+
+def test_fused_iterations_continue_across_launches(monkeypatch):
+    """A solve that needs more iterations than one launch does carries r.z over to the next
+    launch: the same iterations and residuals as a solve in one launch."""
+    grid, kappa, dirichlet = ref.obstacle_problem(40)
+    solver = poisson.solver_for(grid)
+    whole = solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-10)
+    monkeypatch.setattr(poisson, "PCG_STEPS", 2)
+    pieces = solver.solve(kappa, dirichlet, method="mgpcg", tol=1e-10)
+    assert whole.iterations == pieces.iterations > 4
+    assert whole.residual_history == pieces.residual_history
+    assert np.array_equal(whole.u, pieces.u)
+
+
+def test_bench_solve_times_fused_iterations_against_stepped_ones_on_one_problem():
     from taichi_porous.bench import solve
 
-    r = solve.run(n=12, repeats=1, baselines=False, serial_n=16, rows_problems=0)
+    r = solve.run(n=12, repeats=1, baselines=False, fused_n=16, rows_problems=0)
     assert "rows" not in r
-    r = r["serial"]
-    assert r["cells"] == 16**3 and r["applies"] == poisson.solver_for(ref.obstacle_problem(16)[0]).serial_iterations()
-    assert r["serial"]["iterations"] == r["stepped"]["iterations"] > 0
-    assert r["stepped_over_serial"] == r["stepped"]["seconds"] / r["serial"]["seconds"] > 0
-    assert poisson.solver_for(ref.obstacle_problem(16)[0]).mg_serial_pcg  # left as it was
+    r = r["fused"]
+    assert r["cells"] == 16**3 and r["applies"] == poisson.solver_for(ref.obstacle_problem(16)[0]).fused_iterations()
+    assert r["fused"]["iterations"] == r["stepped"]["iterations"] > 0
+    assert r["stepped_over_fused"] == r["stepped"]["seconds"] / r["fused"]["seconds"] > 0
+    assert poisson.solver_for(ref.obstacle_problem(16)[0]).mg_fused_pcg  # left as it was
 
 
 def test_bench_solve_times_rows_against_cells_on_the_bench_city_fields():
@@ -234,7 +276,7 @@ def test_bench_solve_times_rows_against_cells_on_the_bench_city_fields():
     reach the tolerance by the reference matrix, and the switch is left as it was."""
     from taichi_porous.bench import solve
 
-    r = solve.run(n=12, repeats=1, baselines=False, serial_n=None, rows_problems=2)["rows"]
+    r = solve.run(n=12, repeats=1, baselines=False, fused_n=None, rows_problems=2)["rows"]
     assert r["grid"] == [64, 64, 16] and r["aspect"] >= multigrid.LINE_MIN_ASPECT and r["problems"] == 2
     assert r["rows"]["levels_by_rows"] > 0 and r["cells"]["levels_by_rows"] == 0
     for name in ("rows", "cells"):

@@ -25,7 +25,7 @@ def _kernels(arch: str, n: int, seeds: int, out) -> None:
         from . import solve, trace
 
         info = runtime.init(arch)
-        s = solve.run(n=n, repeats=3, baselines=False, serial_n=None)["ours"]
+        s = solve.run(n=n, repeats=3, baselines=False, fused_n=None)["ours"]
         t = trace.run(seeds=seeds, runs=5, baseline_seeds=0)
         out.put({"arch": info.arch, "threads": info.threads, "solve_seconds": s["seconds"],
                  "solve_iterations": s["iterations"], "solve_compile_seconds": s["compile_seconds"],

@@ -14,10 +14,11 @@ ball (u = 1) and a goal ball (u = 0), tolerance 1e-6 on ``||b - A u|| / ||b||``.
 - bandwidth: one finest-level red-black smoothing sweep's minimal traffic (bytes read and written
   once each, ``PoissonSolver.smoother_bytes``) over its median time, against a numpy copy of an
   array of half that size (read + write), measured in the same run.
-- serial: on ``serial_n``^3 cells (the size of a planning field), MGPCG with whole iterations
-  in one single-threaded launch (``PoissonSolver.mg_serial_pcg``, where the cycle is one launch:
-  CPU, at most 65536 cells, one or two threads; ``applies`` says whether it does here) against a
-  launch per vector step, medians of ``repeats`` solves each after a first, in the same run.
+- fused: on ``fused_n``^3 cells (the size of a planning field), MGPCG with whole iterations
+  in one launch split between two workers (``PoissonSolver.mg_fused_pcg``, where the cycle is
+  one launch: CPU, at most 65536 cells, one or two threads; ``applies`` says whether it does
+  here) against a launch per vector step, medians of ``repeats`` solves each after a first, in
+  the same run.
 - rows: on the field grid of ``bench plan``'s city (64 x 64 x 16 cells 2.1 times wider than tall,
   solved on 2 x 2 x 2 blocks as the planner does with ``--field-coarsen 2``), the Darcy problems
   of the ``rows_problems`` agents of that city's seed-0 fleet of that size (its map, start ball
@@ -108,21 +109,21 @@ def _bandwidth(solver: poisson.PoissonSolver, repeats: int) -> dict:
             "sweep_seconds": sweep, "bytes_per_sweep": nbytes}
 
 
-def _serial_vs_stepped(n: int, repeats: int) -> dict:
+def _fused_vs_stepped(n: int, repeats: int) -> dict:
     grid, kappa, dirichlet = reference.obstacle_problem(n)
     solver = poisson.solver_for(grid)
-    out = {"n": n, "cells": grid.cells, "applies": solver.serial_iterations()}
+    out = {"n": n, "cells": grid.cells, "applies": solver.fused_iterations()}
     try:
-        for name, serial in (("serial", True), ("stepped", False)):
-            solver.mg_serial_pcg = serial
+        for name, fused in (("fused", True), ("stepped", False)):
+            solver.mg_fused_pcg = fused
             solver.solve(kappa, dirichlet, method="mgpcg", tol=TOL)  # compile apart
             results = []
             seconds = _median_seconds(lambda: results.append(solver.solve(kappa, dirichlet, method="mgpcg", tol=TOL)),
                                       repeats)
             out[name] = {"seconds": seconds, "iterations": results[-1].iterations}
     finally:
-        solver.mg_serial_pcg = True  # the solver is the process's one for this grid
-    out["stepped_over_serial"] = out["stepped"]["seconds"] / out["serial"]["seconds"]
+        solver.mg_fused_pcg = True  # the solver is the process's one for this grid
+    out["stepped_over_fused"] = out["stepped"]["seconds"] / out["fused"]["seconds"]
     return out
 
 
@@ -174,9 +175,9 @@ def _rows_vs_cells(problems: int, repeats: int) -> dict:
 
 
 def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0, baselines: bool = True,
-        serial_n: int | None = 40, rows_problems: int = 12) -> dict:
+        fused_n: int | None = 40, rows_problems: int = 12) -> dict:
     """Benchmark on n^3 cells; returns the figures described in the module docstring (without
-    scipy CG, pyamg and the bandwidth unless ``baselines``, without ``serial`` when ``serial_n``
+    scipy CG, pyamg and the bandwidth unless ``baselines``, without ``fused`` when ``fused_n``
     is None, without ``rows`` when ``rows_problems`` is 0)."""
     info = runtime.ensure()
     grid, kappa, dirichlet = reference.obstacle_problem(n)
@@ -195,8 +196,8 @@ def run(n: int = 128, repeats: int = 5, cg_seconds: float = 120.0, baselines: bo
            "ours": ours}
     if baselines:
         out.update(scipy_cg=_scipy_cg(system, cg_seconds), pyamg=_pyamg(system), bandwidth=_bandwidth(solver, repeats))
-    if serial_n:
-        out["serial"] = _serial_vs_stepped(serial_n, repeats)
+    if fused_n:
+        out["fused"] = _fused_vs_stepped(fused_n, repeats)
     if rows_problems:
         out["rows"] = _rows_vs_cells(rows_problems, repeats)
     return out

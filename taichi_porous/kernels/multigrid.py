@@ -49,7 +49,10 @@ Loops. On CPUs a thread walks a row of the last grid axis (contiguous in memory,
 division per cell); on GPUs one thread per cell. On CPUs the levels under ``fuse_max_cells`` run
 their whole part of a cycle in one single-threaded launch: a W-cycle visits them often, and each
 launch costs more host time than their cells take (a 128 x 128 x 32 cycle: 238 launches -> 34);
-with one or two threads a hierarchy of at most ``fuse_whole_max_cells`` cells runs whole so.
+with one or two threads a hierarchy of at most ``fuse_whole_max_cells`` cells runs whole so. The
+Poisson solver's whole MGPCG iterations run in one launch too, the cycle split between two workers
+(``split_cycle_body``, ``phases.Phases``): the levels' cells in two halves along x, which one
+colour's sweep, a transfer or a vector step may update in any order.
 """
 from dataclasses import dataclass
 
@@ -58,6 +61,7 @@ import taichi as ti
 
 from .. import runtime
 from ..grid import Grid
+from .phases import PARTS
 
 GEOM = ti.types.vector(8, ti.i32)  # (offset, nx, ny, nz, stride_x, stride_y, stride_z, rows)
 COARSEST_MAX_CELLS_PER_AXIS = 4
@@ -155,48 +159,73 @@ def flat_index(g, i, j, k):
 def for_cells(g, color: ti.template(), dim: ti.template(), body: ti.template(), a: ti.template(),
               b: ti.template(), q):
     """color: -1 every cell, 0 red ((i+j+k) even), 1 black."""
-    if ti.static(_row_loops() and dim == 3):
-        for i, j in ti.ndrange(g[1], g[2]):
-            base = flat_index(g, i, j, 0)
-            if ti.static(color < 0):
-                for k in range(g[3]):
-                    body(ti.Vector([i, j, k]), base + k, g, a, b, q)
-            else:
-                k0 = (i + j + color) % 2
-                for t in range((g[3] - k0 + 1) // 2):
-                    body(ti.Vector([i, j, k0 + 2 * t]), base + k0 + 2 * t, g, a, b, q)
-    elif ti.static(_row_loops()):
-        for i in range(g[1]):
-            base = flat_index(g, i, 0, 0)
-            if ti.static(color < 0):
-                for j in range(g[2]):
-                    body(ti.Vector([i, j, 0]), base + j, g, a, b, q)
-            else:
-                j0 = (i + color) % 2
-                for t in range((g[2] - j0 + 1) // 2):
-                    body(ti.Vector([i, j0 + 2 * t, 0]), base + j0 + 2 * t, g, a, b, q)
+    if ti.static(color < 0):
+        for_cells_in(g, 0, g[1], dim, body, a, b, q)
     else:
-        for i, j, k in ti.ndrange(g[1], g[2], g[3]):
-            if ti.static(color < 0) or (i + j + k) % 2 == color:
+        for_color_in(g, 0, g[1], color, dim, body, a, b, q)
+
+
+@ti.func
+def for_cells_in(g, i0, i1, dim: ti.template(), body: ti.template(), a: ti.template(), b: ti.template(), q):
+    """``for_cells`` over every cell with i0 <= i < i1."""
+    if ti.static(_row_loops() and dim == 3):
+        for i, j in ti.ndrange((i0, i1), g[2]):
+            base = flat_index(g, i, j, 0)
+            for k in range(g[3]):
+                body(ti.Vector([i, j, k]), base + k, g, a, b, q)
+    elif ti.static(_row_loops()):
+        for i in range(i0, i1):
+            base = flat_index(g, i, 0, 0)
+            for j in range(g[2]):
+                body(ti.Vector([i, j, 0]), base + j, g, a, b, q)
+    else:
+        for i, j, k in ti.ndrange((i0, i1), g[2], g[3]):
+            body(ti.Vector([i, j, k]), flat_index(g, i, j, k), g, a, b, q)
+
+
+@ti.func
+def for_color_in(g, i0, i1, color, dim: ti.template(), body: ti.template(), a: ti.template(), b: ti.template(), q):
+    """``for_cells`` over the cells of ``color`` (0 or 1, any value) with i0 <= i < i1."""
+    if ti.static(_row_loops() and dim == 3):
+        for i, j in ti.ndrange((i0, i1), g[2]):
+            base = flat_index(g, i, j, 0)
+            k0 = (i + j + color) % 2
+            for t in range((g[3] - k0 + 1) // 2):
+                body(ti.Vector([i, j, k0 + 2 * t]), base + k0 + 2 * t, g, a, b, q)
+    elif ti.static(_row_loops()):
+        for i in range(i0, i1):
+            base = flat_index(g, i, 0, 0)
+            j0 = (i + color) % 2
+            for t in range((g[2] - j0 + 1) // 2):
+                body(ti.Vector([i, j0 + 2 * t, 0]), base + j0 + 2 * t, g, a, b, q)
+    else:
+        for i, j, k in ti.ndrange((i0, i1), g[2], g[3]):
+            if (i + j + k) % 2 == color:
                 body(ti.Vector([i, j, k]), flat_index(g, i, j, k), g, a, b, q)
 
 
 @ti.func
 def sum_cells(g, dim: ti.template(), body: ti.template(), a: ti.template(), b: ti.template(), q):
     """Sum of ``body(...)`` (float64) over every cell of level ``g``."""
+    return sum_cells_in(g, 0, g[1], dim, body, a, b, q)
+
+
+@ti.func
+def sum_cells_in(g, i0, i1, dim: ti.template(), body: ti.template(), a: ti.template(), b: ti.template(), q):
+    """``sum_cells`` over the cells with i0 <= i < i1."""
     acc = ti.f64(0.0)
     if ti.static(_row_loops() and dim == 3):
-        for i, j in ti.ndrange(g[1], g[2]):
+        for i, j in ti.ndrange((i0, i1), g[2]):
             base = flat_index(g, i, j, 0)
             for k in range(g[3]):
                 acc += body(ti.Vector([i, j, k]), base + k, g, a, b, q)
     elif ti.static(_row_loops()):
-        for i in range(g[1]):
+        for i in range(i0, i1):
             base = flat_index(g, i, 0, 0)
             for j in range(g[2]):
                 acc += body(ti.Vector([i, j, 0]), base + j, g, a, b, q)
     else:
-        for i, j, k in ti.ndrange(g[1], g[2], g[3]):
+        for i, j, k in ti.ndrange((i0, i1), g[2], g[3]):
             acc += body(ti.Vector([i, j, k]), flat_index(g, i, j, k), g, a, b, q)
     return acc
 
@@ -248,6 +277,8 @@ class Hierarchy:
         builder.place(self.n_levels)
         self.visits = ti.field(ti.i32)  # _small_cycle's recursion state
         builder.dense(ti.i, self.MAX_LEVELS).place(self.visits)
+        self.split_visits = ti.field(ti.i32)  # split_cycle_body's, per worker
+        builder.dense(ti.ij, (PARTS, self.MAX_LEVELS)).place(self.split_visits)
         # CPU: levels under fuse_max_cells cells run as one single-threaded launch (see cycle): each
         # launch costs ~0.1 ms of host time, what one thread needs for ~2e4 cells. On a GPU one
         # thread would walk them far slower than a launch per level costs.
@@ -327,7 +358,7 @@ class Hierarchy:
         self.e[c] = self.e[c] + omega * (self.r[c] + s) / d
 
     @ti.func
-    def _relax_from_zero(self, I, c, g, color: ti.template(), unused_b: ti.template(), omega):
+    def _relax_from_zero(self, I, c, g, color, unused_b: ti.template(), omega):
         # the first half sweep from e = 0 writes every cell: `color` relaxed, the other zeroed
         v = ti.cast(0, self.real)
         if (I[0] + I[1] + I[2]) % 2 == color:
@@ -376,10 +407,10 @@ class Hierarchy:
             self.e[c] = self.e[c] + self.row_upper[c] * self.e[c + 1]
 
     @ti.func
-    def _line_sweep(self, g, color, from_zero):
-        """Half a zebra sweep of level g: the rows with (i + j) % 2 == color; ``from_zero``: with
-        every e taken as 0 before, the other rows zeroed."""
-        for i, j in ti.ndrange(g[1], g[2]):
+    def _line_sweep(self, g, color, from_zero, i0, i1):
+        """Half a zebra sweep of level g (of its rows with i0 <= i < i1): the rows with
+        (i + j) % 2 == color; ``from_zero``: with every e taken as 0 before, the other rows zeroed."""
+        for i, j in ti.ndrange((i0, i1), g[2]):
             if (i + j) % 2 == color:
                 self._line(i, j, g, from_zero)
             elif from_zero:
@@ -388,25 +419,26 @@ class Hierarchy:
                     self.e[base + k] = 0
 
     @ti.func
-    def _point_sweep(self, g, color: ti.template(), from_zero, w):
+    def _point_sweep(self, g, color, from_zero, w, i0, i1):
         if from_zero:
-            for_cells(g, -1, self.dim, self._relax_from_zero, color, None, w)
+            for_cells_in(g, i0, i1, self.dim, self._relax_from_zero, color, None, w)
         else:
-            for_cells(g, color, self.dim, self._relax, None, None, w)
+            for_color_in(g, i0, i1, color, self.dim, self._relax, None, None, w)
 
     @ti.func
-    def half_sweep(self, g, color: ti.template(), from_zero, w, rows: ti.template()):
-        """Relax the rows or cells of ``color`` on level g; ``from_zero``: e = 0 before, so this
-        writes every cell. ``rows`` (``rows_mode``): 0 cells, 1 rows, 2 as the level says."""
+    def half_sweep(self, g, color, from_zero, w, rows: ti.template(), i0, i1):
+        """Relax the rows or cells of ``color`` on level g with i0 <= i < i1; ``from_zero``: e = 0
+        before, so this writes every cell. ``rows`` (``rows_mode``): 0 cells, 1 rows, 2 as the level
+        says. Cells (rows) of one colour couple only to the other's: any split of i gives the same."""
         if ti.static(rows == 1):
-            self._line_sweep(g, color, from_zero)
+            self._line_sweep(g, color, from_zero, i0, i1)
         elif ti.static(rows == 2):
             if g[7] != 0:
-                self._line_sweep(g, color, from_zero)
+                self._line_sweep(g, color, from_zero, i0, i1)
             else:
-                self._point_sweep(g, color, from_zero, w)
+                self._point_sweep(g, color, from_zero, w, i0, i1)
         else:
-            self._point_sweep(g, color, from_zero, w)
+            self._point_sweep(g, color, from_zero, w, i0, i1)
 
     @ti.kernel
     def _smooth(self, level: ti.i32, color: ti.template(), first: ti.template(), omega: ti.f64,
@@ -414,9 +446,9 @@ class Hierarchy:
         g = self.geoms[level]
         w = ti.cast(omega, self.real)
         if ti.static(first):
-            self.half_sweep(g, color, True, w, rows)
+            self.half_sweep(g, color, True, w, rows, 0, g[1])
         else:
-            self.half_sweep(g, color, False, w, rows)
+            self.half_sweep(g, color, False, w, rows, 0, g[1])
 
     def sweep(self, level: int, order: str = "rb", first: bool = False) -> None:
         """One red-black sweep of level ``level`` in ``order`` ("rb" or "br"); ``first``: e = 0 before."""
@@ -541,8 +573,8 @@ class Hierarchy:
     @ti.func
     def _pre_smooth(self, g, nu, w, from_zero, rows: ti.template()):
         for s in range(nu):
-            self.half_sweep(g, 0, s == 0 and from_zero, w, rows)
-            self.half_sweep(g, 1, False, w, rows)
+            self.half_sweep(g, 0, s == 0 and from_zero, w, rows, 0, g[1])
+            self.half_sweep(g, 1, False, w, rows, 0, g[1])
 
     @ti.func
     def small_cycle_body(self, top, from_zero, nu, gamma, w_min_cells, sweeps, omega, red_only: ti.template(),
@@ -579,11 +611,66 @@ class Hierarchy:
                     g = self.geoms[l]
                     for_cells(g, -1, self.dim, self._prolong_cell, None, None, self.geoms[l + 1])
                     for s in range(nu):
-                        self.half_sweep(g, 1, False, w, rows)
-                        self.half_sweep(g, 0, False, w, rows)
+                        self.half_sweep(g, 1, False, w, rows, 0, g[1])
+                        self.half_sweep(g, 0, False, w, rows, 0, g[1])
                     if l == top:
                         break
                     l -= 1
+
+    @ti.func
+    def split_cycle_body(self, ph: ti.template(), wk, nu, gamma, w_min_cells, split_min_cells, sweeps, omega,
+                         red_only: ti.template(), rows: ti.template()):
+        """``cycle(0, from_zero=True)`` by worker ``wk`` of a launch in phases (``phases.Phases``
+        ``ph``): the steps of ``small_cycle_body`` in the same order, each a phase, split along x
+        where the level it writes has at least ``split_min_cells`` cells (else the first part is the
+        whole level); the coarsest level's solve is one part. The same result as
+        ``small_cycle_body(0, 1, ...)`` whoever does which part: no step has a sum. Steps of a
+        level visit (``step``): 2 nu half sweeps, the restriction, (the coarser visits), the
+        prolongation, 2 nu half sweeps. One phase site for every step keeps the kernel's code (and
+        its compile time: 2.3x with a site per step) small."""
+        w = ti.cast(omega, self.real)
+        bottom = self.n_levels[None] - 1
+        l, step = 0, 0
+        fz = True  # the level's e is 0 before its first sweep
+        while True:
+            g = self.geoms[l]
+            target = g  # the level the step writes
+            if l < bottom and step == 2 * nu:
+                target = self.geoms[l + 1]
+            whole = target[1] * target[2] * target[3] < split_min_cells
+            part = ph.begin(wk)
+            while part < PARTS:
+                i0, i1 = ph.split(target[1], part, whole)
+                if l == bottom:
+                    if part == 0:
+                        self._coarse_body(bottom, sweeps)
+                elif step == 2 * nu:
+                    for_cells_in(target, i0, i1, self.dim, self._restrict_cell, red_only, rows, g)
+                elif step == 2 * nu + 1:
+                    for_cells_in(g, i0, i1, self.dim, self._prolong_cell, None, None, self.geoms[l + 1])
+                else:  # red first before the restriction, black first after the prolongation
+                    self.half_sweep(g, step % 2 if step < 2 * nu else 1 - step % 2, step == 0 and fz, w, rows, i0, i1)
+                part = ph.next(wk, part, 0.0)
+            ph.end(wk)
+            back = False  # back at l - 1 from a visit of l
+            if l < bottom and step == 2 * nu:
+                self.split_visits[wk, l] = 0
+                l, step, fz = l + 1, 0, True
+            elif l == bottom or step == 4 * nu + 1:
+                if l == 0:
+                    break
+                l -= 1
+                back = True
+            else:
+                step += 1
+            if back:
+                self.split_visits[wk, l] += 1
+                again = l + 2 <= bottom and self.geoms[l + 1][1] * self.geoms[l + 1][2] * \
+                    self.geoms[l + 1][3] >= w_min_cells
+                if again and self.split_visits[wk, l] < gamma:
+                    l, step, fz = l + 1, 0, False  # the next visit improves the e already there
+                else:
+                    step = 2 * nu + 1
 
     @ti.kernel
     def _small_cycle(self, top: ti.i32, from_zero: ti.i32, nu: ti.i32, gamma: ti.i32, w_min_cells: ti.i32,
@@ -607,6 +694,15 @@ class Hierarchy:
         lv = self.levels
         return level < len(lv) - 1 and (lv[level].cells < self.fuse_max_cells
                                         or (level == 0 and lv[0].cells <= self.fuse_whole_max_cells))
+
+    def split_phases_bound(self) -> int:
+        """At least the phases of one MGPCG iteration of ``split_cycle_body`` (4 of them outside the
+        cycle): a level visited v <= gamma^l times has 4 nu + 2 phases per visit, the coarsest 1."""
+        phases, visits = 4, 1
+        for lay in self.levels[:-1]:
+            phases += visits * (4 * self.nu + 2)
+            visits *= max(1, self.gamma)
+        return phases + visits
 
     @property
     def rows_mode(self) -> int:

@@ -33,13 +33,16 @@ import taichi as ti
 from .. import runtime
 from ..errors import SolverError
 from ..grid import Grid
-from .multigrid import Hierarchy, flat_index, for_cells, layouts, sum_cells
+from .multigrid import Hierarchy, flat_index, for_cells, for_cells_in, layouts, sum_cells, sum_cells_in
+from .phases import PARTS, Phases
 from .permeability import harmonic
 
 METHODS = ("mgpcg", "mg", "sor", "jacobi")
 DIVERGED = 1e4  # a relative residual this many times above max(initial, 1) counts as divergence
 JACOBI_BATCH = 8  # Jacobi iterations per kernel launch (even)
-PCG_STEPS = 128  # MGPCG iterations per launch of the single-threaded solve (_Workspace._pcg_serial)
+PCG_STEPS = 128  # MGPCG iterations per launch of the fused solve, at most (_Workspace._pcg_fused)
+PCG_PHASES = 8192  # phases per launch of the fused solve (phases.Phases)
+SPLIT_MIN_CELLS = 2048  # the fused solve splits the sweeps of levels this large between two workers
 MIN_CAPACITY = 1 << 18  # padded cells of a first workspace
 
 
@@ -73,10 +76,11 @@ class _Workspace:
         self.x, self.p, self.res, self.q, self.b = (ti.field(ti.f64) for _ in range(5))
         for f in (self.x, self.p, self.res, self.q, self.b):
             builder.dense(ti.i, capacity).place(f)
-        # the single-threaded MGPCG's relative residuals and its (r.z, p.Ap, breakdown) between launches
+        # the fused MGPCG's relative residuals and its (r.z, p.Ap, breakdown, iterations) per launch
         self.pcg_history, self.pcg_state = ti.field(ti.f64), ti.field(ti.f64)
         builder.dense(ti.i, PCG_STEPS).place(self.pcg_history)
-        builder.dense(ti.i, 3).place(self.pcg_state)
+        builder.dense(ti.i, 4).place(self.pcg_state)
+        self.phases = Phases(PCG_PHASES, builder)
         self._tree = builder.finalize()
 
     def destroy(self) -> None:
@@ -264,44 +268,63 @@ class _Workspace:
     def _direction(self, beta: ti.f64):
         for_cells(self.mg.geoms[0], -1, self.dim, self._direction_cell, None, None, beta)
 
+    @ti.func
+    def _phase_sum(self, wk, g, whole, body: ti.template(), q):
+        """One phase of worker ``wk``: sum_cells of ``body`` over level g, in PARTS parts (or whole)."""
+        part = self.phases.begin(wk)
+        while part < PARTS:
+            i0, i1 = self.phases.split(g[1], part, whole)
+            part = self.phases.next(wk, part, sum_cells_in(g, i0, i1, self.dim, body, None, None, q))
+        return self.phases.end(wk)
+
     @ti.kernel
-    def _pcg_serial(self, fresh: ti.i32, bnorm: ti.f64, tol: ti.f64, limit: ti.f64, steps: ti.i32, nu: ti.i32,
-                    gamma: ti.i32, w_min_cells: ti.i32, sweeps: ti.i32, omega: ti.f64, red_only: ti.template(),
-                    rows: ti.template()) -> ti.i32:
-        """Up to ``steps`` MGPCG iterations on one thread, in one launch: ``run_mgpcg``'s host loop
-        (the same cell bodies in the same order; its sums serial, so the same whatever the thread
-        count). ``fresh``: the first iteration of a solve (no previous direction); stops after an
-        iteration whose relative residual is <= tol or not <= limit (divergence or NaN: the host
-        raises) or on breakdown (pcg_state[2] = 1). Returns the iterations done; their relative
-        residuals are in pcg_history, r.z and p.Ap in pcg_state."""
-        done = 0
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            g = self.mg.geoms[0]
-            rz = self.pcg_state[0]
-            first = fresh
-            self.pcg_state[2] = 0.0
-            while done < steps:
-                self.mg.small_cycle_body(0, 1, nu, gamma, w_min_cells, sweeps, omega, red_only, rows)
-                rz_new = sum_cells(g, self.dim, self._dot_cell, None, None, 0)
-                beta = ti.f64(0.0)
-                if first == 0:
-                    beta = rz_new / rz
-                for_cells(g, -1, self.dim, self._direction_cell, None, None, beta)
-                rz = rz_new
-                first = 0
-                pq = sum_cells(g, self.dim, self._matvec_cell, None, None, 0)
+    def _pcg_fused(self, fresh: ti.i32, rz0: ti.f64, bnorm: ti.f64, tol: ti.f64, limit: ti.f64, steps: ti.i32,
+                   nu: ti.i32, gamma: ti.i32, w_min_cells: ti.i32, split_min_cells: ti.i32, sweeps: ti.i32,
+                   omega: ti.f64, red_only: ti.template(), rows: ti.template()):
+        """Up to ``steps`` MGPCG iterations in one launch: ``run_mgpcg``'s host loop, its cycle
+        ``Hierarchy.split_cycle_body``, each step a phase split between the CPU threads (one worker
+        per Taichi block, ``phases.Phases``). The same cell bodies in the same order; each sum is
+        its two halves' (i < nx/2, i >= nx/2) in that order, so the result is the same whatever the
+        thread count. ``fresh``: the first iteration of a solve (no previous direction); ``rz0``:
+        the previous launch's r.z. Stops after an iteration whose relative residual is <= tol or
+        not <= limit (divergence or NaN: the host raises) or on breakdown. Writes pcg_history
+        (relative residuals) and pcg_state (r.z, p.Ap, breakdown, iterations)."""
+        for t in range(PARTS * runtime.CPU_TASK_ITEMS):
+            if t % runtime.CPU_TASK_ITEMS == 0:
+                wk = t // runtime.CPU_TASK_ITEMS
+                g = self.mg.geoms[0]
+                whole = g[1] * g[2] * g[3] < split_min_cells
+                rz, pq = rz0, ti.f64(0.0)
+                first, done, broke = fresh, 0, 0
+                while done < steps:
+                    self.mg.split_cycle_body(self.phases, wk, nu, gamma, w_min_cells, split_min_cells, sweeps,
+                                             omega, red_only, rows)
+                    rz_new = self._phase_sum(wk, g, whole, self._dot_cell, 0)
+                    beta = ti.f64(0.0)
+                    if first == 0:
+                        beta = rz_new / rz
+                    part = self.phases.begin(wk)
+                    while part < PARTS:
+                        i0, i1 = self.phases.split(g[1], part, whole)
+                        for_cells_in(g, i0, i1, self.dim, self._direction_cell, None, None, beta)
+                        part = self.phases.next(wk, part, 0.0)
+                    self.phases.end(wk)
+                    rz = rz_new
+                    first = 0
+                    pq = self._phase_sum(wk, g, whole, self._matvec_cell, 0)
+                    if not (pq > 0 and rz > 0):
+                        broke = 1
+                        break
+                    rel = ti.sqrt(self._phase_sum(wk, g, whole, self._cg_update_cell, rz / pq)) / bnorm
+                    self.pcg_history[done] = rel  # every worker writes the same values
+                    done += 1
+                    if rel <= tol or not (rel <= limit):
+                        break
+                self.pcg_state[0] = rz
                 self.pcg_state[1] = pq
-                if not (pq > 0 and rz > 0):
-                    self.pcg_state[2] = 1.0
-                    break
-                rel = ti.sqrt(sum_cells(g, self.dim, self._cg_update_cell, None, None, rz / pq)) / bnorm
-                self.pcg_history[done] = rel
-                done += 1
-                if rel <= tol or not (rel <= limit):
-                    break
-            self.pcg_state[0] = rz
-        return done
+                self.pcg_state[2] = ti.cast(broke, ti.f64)
+                self.pcg_state[3] = ti.cast(done, ti.f64)
+                self.phases.finish(wk)
 
     # -- solvers (host loops over iterations) -------------------------------------------------
 
@@ -346,21 +369,23 @@ class _Workspace:
             self._correct()
             self._record(history, self._relres(bnorm, self.q, True), "mg")
 
-    def run_mgpcg(self, bnorm, tol, max_iter, history, serial=True):
-        """``serial``: whole iterations in one launch (``_pcg_serial``) where the cycle is one."""
+    def run_mgpcg(self, bnorm, tol, max_iter, history, fused=True):
+        """``fused``: whole iterations in one launch (``_pcg_fused``) where the cycle is one."""
         self.mg.setup()
         self._record(history, self._relres(bnorm, self.res, True), "mgpcg")
-        if history[-1] > tol and max_iter > 0 and serial and self.mg.fused(0):
-            # the whole cycle is one single-threaded launch anyway: so is the whole iteration (its
-            # four vector launches and their syncs cost about what the cycle does, 64 x 64 x 16)
-            limit, fresh = DIVERGED * max(history[0], 1.0), 1
+        per_launch = min(PCG_STEPS, PCG_PHASES // self.mg.split_phases_bound())
+        if history[-1] > tol and max_iter > 0 and fused and self.mg.fused(0) and per_launch > 0:
+            # the whole cycle is one launch anyway: so is the whole iteration (its four vector
+            # launches and their syncs cost about what the cycle does, 64 x 64 x 16)
+            limit, fresh, rz = DIVERGED * max(history[0], 1.0), 1, 0.0
+            nu, gamma, w_min_cells, sweeps, omega, red_only, rows = self.mg.cycle_args()
             while True:
-                done = self._pcg_serial(fresh, bnorm, tol, limit, min(PCG_STEPS, max_iter + 1 - len(history)),
-                                        *self.mg.cycle_args())
+                self._pcg_fused(fresh, rz, bnorm, tol, limit, min(per_launch, max_iter + 1 - len(history)),
+                                nu, gamma, w_min_cells, SPLIT_MIN_CELLS, sweeps, omega, red_only, rows)
                 # element reads: a to_numpy costs a launch and a copy of every slot (~0.3 ms each)
-                for i in range(done):
+                rz, pq, broke, done = (self.pcg_state[i] for i in range(4))
+                for i in range(int(done)):
                     self._record(history, float(self.pcg_history[i]), "mgpcg")
-                rz, pq, broke = (self.pcg_state[i] for i in range(3))
                 if broke:
                     raise SolverError(f"mgpcg breakdown: p.Ap = {pq:.3e}, r.z = {rz:.3e}", history)
                 if history[-1] <= tol or len(history) > max_iter:
@@ -408,9 +433,9 @@ class PoissonSolver:
     ``sor_omega`` (None: ``_Workspace.sor_omega_estimate``), and for multigrid ``mg_nu`` (smoothing
     sweeps before and after each coarse correction, 2), ``mg_gamma`` (1: V-cycle, 2: W-cycle, the
     default; coarse levels under ``mg_w_min_cells`` = 1024 cells are visited once), ``mg_omega``
-    (smoother relaxation, 1), ``coarse_sweeps`` (40) and ``mg_serial_pcg`` (True: where the whole
-    cycle runs as one single-threaded launch, on CPU up to 65536 cells, MGPCG runs whole
-    iterations in one launch too, ``_Workspace._pcg_serial``; False: a launch per vector step).
+    (smoother relaxation, 1), ``coarse_sweeps`` (40) and ``mg_fused_pcg`` (True: where the whole
+    cycle runs as one launch, on CPU up to 65536 cells, MGPCG runs whole iterations in one launch
+    too, split between two workers, ``_Workspace._pcg_fused``; False: a launch per vector step).
     """
 
     def __init__(self, grid: Grid) -> None:
@@ -427,7 +452,7 @@ class PoissonSolver:
         self.sor_omega = None
         self.mg_nu, self.mg_gamma, self.mg_omega, self.coarse_sweeps = 2, 2, 1.0, 40
         self.mg_w_min_cells = 1024
-        self.mg_serial_pcg = True
+        self.mg_fused_pcg = True
 
     def solve(self, kappa: np.ndarray, dirichlet: np.ndarray, method: str = "mgpcg", tol: float = 1e-6,
               max_iter: int | None = None, x0: np.ndarray | None = None) -> SolveResult:
@@ -481,7 +506,7 @@ class PoissonSolver:
         history: list[float] = []
         if method == "mgpcg":
             try:
-                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history, self.mg_serial_pcg)
+                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history, self.mg_fused_pcg)
             except SolverError:
                 if self.mg_gamma == 1:
                     raise
@@ -493,7 +518,7 @@ class PoissonSolver:
                 ws, bnorm = self._load(kappa64, fixed, start)
                 ws.mg.gamma = 1
                 method, history = "mgpcg-v", []
-                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history, self.mg_serial_pcg)
+                relres = ws.run_mgpcg(bnorm, tol, int(max_iter), history, self.mg_fused_pcg)
         else:
             if method == "mg":
                 ws.run_mg(bnorm, tol, int(max_iter), history)
@@ -507,12 +532,12 @@ class PoissonSolver:
         ws.extract(u)
         return SolveResult(u, method, len(history) - 1, relres, tuple(history), time.perf_counter() - t0)
 
-    def serial_iterations(self) -> bool:
-        """Whether MGPCG runs whole iterations in one launch on this grid (``mg_serial_pcg`` and a
-        cycle that is one single-threaded launch here)."""
+    def fused_iterations(self) -> bool:
+        """Whether MGPCG runs whole iterations in one launch on this grid (``mg_fused_pcg`` and a
+        cycle that is one launch here)."""
         ws = _workspace(self.grid.ndim, self.cells)
         ws.bind(self.levels)
-        return bool(self.mg_serial_pcg and ws.mg.fused(0))
+        return bool(self.mg_fused_pcg and ws.mg.fused(0))
 
     def _load(self, kappa64: np.ndarray, fixed: np.ndarray, start: np.ndarray):
         """Bind the process's workspace to this grid and load the problem: (workspace, ||b||)."""
