@@ -618,6 +618,30 @@ class Hierarchy:
                     l -= 1
 
     @ti.func
+    def setup_body(self, ph: ti.template(), wk, split_min_cells, rows: ti.template()):
+        """``setup()`` by worker ``wk`` of a launch in phases (see ``split_cycle_body``): each
+        coarsening one phase, the rows' factors of every level one more."""
+        bottom = self.n_levels[None] - 1
+        for l in range(bottom):
+            g = self.geoms[l + 1]
+            part = ph.begin(wk)
+            while part < PARTS:
+                i0, i1 = ph.split(g[1], part, g[1] * g[2] * g[3] < split_min_cells)
+                for_cells_in(g, i0, i1, self.dim, self._coarsen_cell, None, None, self.geoms[l])
+                part = ph.next(wk, part, 0.0)
+            ph.end(wk)
+        if ti.static(rows != 0):
+            part = ph.begin(wk)
+            while part < PARTS:
+                for l in range(bottom + 1):
+                    g = self.geoms[l]
+                    i0, i1 = ph.split(g[1], part, g[1] * g[2] * g[3] < split_min_cells)
+                    for i, j in ti.ndrange((i0, i1), g[2]):
+                        self._factor_row(flat_index(g, i, j, 0), g)
+                part = ph.next(wk, part, 0.0)
+            ph.end(wk)
+
+    @ti.func
     def split_cycle_body(self, ph: ti.template(), wk, nu, gamma, w_min_cells, split_min_cells, sweeps, omega,
                          red_only: ti.template(), rows: ti.template()):
         """``cycle(0, from_zero=True)`` by worker ``wk`` of a launch in phases (``phases.Phases``
@@ -697,8 +721,9 @@ class Hierarchy:
 
     def split_phases_bound(self) -> int:
         """At least the phases of one MGPCG iteration of ``split_cycle_body`` (4 of them outside the
-        cycle): a level visited v <= gamma^l times has 4 nu + 2 phases per visit, the coarsest 1."""
-        phases, visits = 4, 1
+        cycle) and of the setup and residuals before and after (``setup_body``: one per level): a
+        level visited v <= gamma^l times has 4 nu + 2 phases per visit, the coarsest 1."""
+        phases, visits = 4 + 3 + len(self.levels), 1
         for lay in self.levels[:-1]:
             phases += visits * (4 * self.nu + 2)
             visits *= max(1, self.gamma)

@@ -76,10 +76,11 @@ class _Workspace:
         self.x, self.p, self.res, self.q, self.b = (ti.field(ti.f64) for _ in range(5))
         for f in (self.x, self.p, self.res, self.q, self.b):
             builder.dense(ti.i, capacity).place(f)
-        # the fused MGPCG's relative residuals and its (r.z, p.Ap, breakdown, iterations) per launch
+        # the fused MGPCG's relative residuals and its (r.z, p.Ap, breakdown, iterations, initial
+        # and final true relative residuals) per launch
         self.pcg_history, self.pcg_state = ti.field(ti.f64), ti.field(ti.f64)
         builder.dense(ti.i, PCG_STEPS).place(self.pcg_history)
-        builder.dense(ti.i, 4).place(self.pcg_state)
+        builder.dense(ti.i, 6).place(self.pcg_state)
         self.phases = Phases(PCG_PHASES, builder)
         self._tree = builder.finalize()
 
@@ -269,37 +270,57 @@ class _Workspace:
         for_cells(self.mg.geoms[0], -1, self.dim, self._direction_cell, None, None, beta)
 
     @ti.func
-    def _phase_sum(self, wk, g, whole, body: ti.template(), q):
+    def _phase_sum(self, wk, g, whole, body: ti.template(), a: ti.template(), b: ti.template(), q):
         """One phase of worker ``wk``: sum_cells of ``body`` over level g, in PARTS parts (or whole)."""
         part = self.phases.begin(wk)
         while part < PARTS:
             i0, i1 = self.phases.split(g[1], part, whole)
-            part = self.phases.next(wk, part, sum_cells_in(g, i0, i1, self.dim, body, None, None, q))
+            part = self.phases.next(wk, part, sum_cells_in(g, i0, i1, self.dim, body, a, b, q))
         return self.phases.end(wk)
 
     @ti.kernel
-    def _pcg_fused(self, fresh: ti.i32, rz0: ti.f64, bnorm: ti.f64, tol: ti.f64, limit: ti.f64, steps: ti.i32,
+    def _prepare_fused(self, bnorm: ti.f64, split_min_cells: ti.i32, rows: ti.template()) -> ti.f64:
+        """``Hierarchy.setup()`` and the initial residual (into res and the hierarchy's r) in one
+        launch, in phases as ``_pcg_fused``; returns the initial relative residual. (A launch of
+        its own: in ``_pcg_fused`` its loops made that kernel compile in 43 s instead of 14.)"""
+        for t in range(PARTS * runtime.CPU_TASK_ITEMS):
+            if t % runtime.CPU_TASK_ITEMS == 0:
+                wk = t // runtime.CPU_TASK_ITEMS
+                g = self.mg.geoms[0]
+                self.mg.setup_body(self.phases, wk, split_min_cells, rows)
+                whole = g[1] * g[2] * g[3] < split_min_cells
+                rr = self._phase_sum(wk, g, whole, self._residual_cell, self.res, True, 0)
+                self.pcg_state[4] = ti.sqrt(rr) / bnorm
+                self.phases.finish(wk)
+        return self.pcg_state[4]
+
+    @ti.kernel
+    def _pcg_fused(self, fresh: ti.i32, rz0: ti.f64, h0: ti.f64, bnorm: ti.f64, tol: ti.f64, steps: ti.i32,
                    nu: ti.i32, gamma: ti.i32, w_min_cells: ti.i32, split_min_cells: ti.i32, sweeps: ti.i32,
                    omega: ti.f64, red_only: ti.template(), rows: ti.template()):
         """Up to ``steps`` MGPCG iterations in one launch: ``run_mgpcg``'s host loop, its cycle
         ``Hierarchy.split_cycle_body``, each step a phase split between the CPU threads (one worker
         per Taichi block, ``phases.Phases``). The same cell bodies in the same order; each sum is
         its two halves' (i < nx/2, i >= nx/2) in that order, so the result is the same whatever the
-        thread count. ``fresh``: the first iteration of a solve (no previous direction); ``rz0``:
-        the previous launch's r.z. Stops after an iteration whose relative residual is <= tol or
-        not <= limit (divergence or NaN: the host raises) or on breakdown. Writes pcg_history
-        (relative residuals) and pcg_state (r.z, p.Ap, breakdown, iterations)."""
+        thread count. ``fresh``: the first launch of a solve (after ``_prepare_fused``), with no
+        previous direction; ``rz0``: the previous launch's r.z; ``h0``: the initial relative
+        residual. Stops after
+        an iteration whose relative residual is <= tol or not <= DIVERGED x max(h0, 1) (divergence
+        or NaN: the host raises) or on breakdown. Writes pcg_history (relative residuals) and
+        pcg_state (r.z, p.Ap, breakdown, iterations, -, final true relative residual)."""
         for t in range(PARTS * runtime.CPU_TASK_ITEMS):
             if t % runtime.CPU_TASK_ITEMS == 0:
                 wk = t // runtime.CPU_TASK_ITEMS
                 g = self.mg.geoms[0]
                 whole = g[1] * g[2] * g[3] < split_min_cells
+                start = h0
+                limit = DIVERGED * ti.max(start, 1.0)
                 rz, pq = rz0, ti.f64(0.0)
                 first, done, broke = fresh, 0, 0
                 while done < steps:
                     self.mg.split_cycle_body(self.phases, wk, nu, gamma, w_min_cells, split_min_cells, sweeps,
                                              omega, red_only, rows)
-                    rz_new = self._phase_sum(wk, g, whole, self._dot_cell, 0)
+                    rz_new = self._phase_sum(wk, g, whole, self._dot_cell, None, None, 0)
                     beta = ti.f64(0.0)
                     if first == 0:
                         beta = rz_new / rz
@@ -311,19 +332,22 @@ class _Workspace:
                     self.phases.end(wk)
                     rz = rz_new
                     first = 0
-                    pq = self._phase_sum(wk, g, whole, self._matvec_cell, 0)
+                    pq = self._phase_sum(wk, g, whole, self._matvec_cell, None, None, 0)
                     if not (pq > 0 and rz > 0):
                         broke = 1
                         break
-                    rel = ti.sqrt(self._phase_sum(wk, g, whole, self._cg_update_cell, rz / pq)) / bnorm
+                    rel = ti.sqrt(self._phase_sum(wk, g, whole, self._cg_update_cell, None, None, rz / pq)) / bnorm
                     self.pcg_history[done] = rel  # every worker writes the same values
                     done += 1
                     if rel <= tol or not (rel <= limit):
                         break
+                # CG's recursive residual drifts from the true one: the true one, for the last launch
+                true_rel = ti.sqrt(self._phase_sum(wk, g, whole, self._residual_cell, self.q, False, 0)) / bnorm
                 self.pcg_state[0] = rz
                 self.pcg_state[1] = pq
                 self.pcg_state[2] = ti.cast(broke, ti.f64)
                 self.pcg_state[3] = ti.cast(done, ti.f64)
+                self.pcg_state[5] = true_rel
                 self.phases.finish(wk)
 
     # -- solvers (host loops over iterations) -------------------------------------------------
@@ -370,28 +394,32 @@ class _Workspace:
             self._record(history, self._relres(bnorm, self.q, True), "mg")
 
     def run_mgpcg(self, bnorm, tol, max_iter, history, fused=True):
-        """``fused``: whole iterations in one launch (``_pcg_fused``) where the cycle is one."""
-        self.mg.setup()
-        self._record(history, self._relres(bnorm, self.res, True), "mgpcg")
+        """``fused``: whole iterations in one launch (``_pcg_fused``) where the cycle is one, the
+        coarse levels' setup and the initial and final residuals in it too."""
         per_launch = min(PCG_STEPS, PCG_PHASES // self.mg.split_phases_bound())
-        if history[-1] > tol and max_iter > 0 and fused and self.mg.fused(0) and per_launch > 0:
+        if fused and self.mg.fused(0) and per_launch > 0:
             # the whole cycle is one launch anyway: so is the whole iteration (its four vector
-            # launches and their syncs cost about what the cycle does, 64 x 64 x 16)
-            limit, fresh, rz = DIVERGED * max(history[0], 1.0), 1, 0.0
+            # launches and their syncs cost about what the cycle does, 64 x 64 x 16), and the
+            # setup's and residuals' six launches cost about 3 ms of a 20 ms solve
             nu, gamma, w_min_cells, sweeps, omega, red_only, rows = self.mg.cycle_args()
-            while True:
-                self._pcg_fused(fresh, rz, bnorm, tol, limit, min(per_launch, max_iter + 1 - len(history)),
+            self._record(history, self._prepare_fused(bnorm, SPLIT_MIN_CELLS, rows), "mgpcg")
+            fresh, rz = 1, 0.0
+            while history[-1] > tol and len(history) <= max_iter:
+                self._pcg_fused(fresh, rz, history[0], bnorm, tol, min(per_launch, max_iter + 1 - len(history)),
                                 nu, gamma, w_min_cells, SPLIT_MIN_CELLS, sweeps, omega, red_only, rows)
                 # element reads: a to_numpy costs a launch and a copy of every slot (~0.3 ms each)
-                rz, pq, broke, done = (self.pcg_state[i] for i in range(4))
+                rz, pq, broke, done, _, relres = (self.pcg_state[i] for i in range(6))
                 for i in range(int(done)):
                     self._record(history, float(self.pcg_history[i]), "mgpcg")
                 if broke:
                     raise SolverError(f"mgpcg breakdown: p.Ap = {pq:.3e}, r.z = {rz:.3e}", history)
                 if history[-1] <= tol or len(history) > max_iter:
-                    break
+                    return relres
                 fresh = 0
-        elif history[-1] > tol and max_iter > 0:
+            return history[-1]  # the initial residual is the true one
+        self.mg.setup()
+        self._record(history, self._relres(bnorm, self.res, True), "mgpcg")
+        if history[-1] > tol and max_iter > 0:
             self.mg.cycle()
             rz = self._dot()
             self._direction(0.0)
