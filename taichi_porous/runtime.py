@@ -153,6 +153,23 @@ def sync() -> None:
         ti.sync()
 
 
+@contextlib.contextmanager
+def without_cfg_optimization():
+    """Kernels first called inside compile without Taichi's control-flow-graph optimisation
+    (store-to-load forwarding and dead-store elimination across a kernel's control flow), which
+    LLVM's own passes repeat. On the fused MGPCG kernels it took 15 of their 19 s of compilation
+    (Taichi 1.7, 12-21) for no run-time gain measured; elsewhere (the count grid's, the speed
+    profiles') turning it off cost run time, so it is off only where asked. The offline cache keys
+    a kernel by this setting, so a kernel is always compiled, and cached, the same way."""
+    cfg = ti.lang.impl.current_cfg()
+    saved = cfg.cfg_optimization
+    cfg.cfg_optimization = False
+    try:
+        yield
+    finally:
+        cfg.cfg_optimization = saved
+
+
 class Timer:
     """Accumulates wall seconds per named phase, for summaries and ``profile``. A phase entered
     inside another is the inner one's time only (the outer's excludes it), so phases never count

@@ -402,11 +402,14 @@ class _Workspace:
             # launches and their syncs cost about what the cycle does, 64 x 64 x 16), and the
             # setup's and residuals' six launches cost about 3 ms of a 20 ms solve
             nu, gamma, w_min_cells, sweeps, omega, red_only, rows = self.mg.cycle_args()
-            self._record(history, self._prepare_fused(bnorm, SPLIT_MIN_CELLS, rows), "mgpcg")
+            with runtime.without_cfg_optimization():
+                start = self._prepare_fused(bnorm, SPLIT_MIN_CELLS, rows)
+            self._record(history, start, "mgpcg")
             fresh, rz = 1, 0.0
             while history[-1] > tol and len(history) <= max_iter:
-                self._pcg_fused(fresh, rz, history[0], bnorm, tol, min(per_launch, max_iter + 1 - len(history)),
-                                nu, gamma, w_min_cells, SPLIT_MIN_CELLS, sweeps, omega, red_only, rows)
+                with runtime.without_cfg_optimization():
+                    self._pcg_fused(fresh, rz, history[0], bnorm, tol, min(per_launch, max_iter + 1 - len(history)),
+                                    nu, gamma, w_min_cells, SPLIT_MIN_CELLS, sweeps, omega, red_only, rows)
                 # element reads: a to_numpy costs a launch and a copy of every slot (~0.3 ms each)
                 rz, pq, broke, done, _, relres = (self.pcg_state[i] for i in range(6))
                 for i in range(int(done)):
