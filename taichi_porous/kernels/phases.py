@@ -15,8 +15,10 @@ walks the same phases: control flow may depend only on kernel arguments and on p
 phase for the whole launch, so a worker that comes late reads what the others read). Counters and
 sums are per phase, ``max_phases`` of them per launch; the last worker out resets the counters.
 
-Memory order: Taichi's atomics on CPU are sequentially consistent read-modify-writes, so a part's
-writes precede its count in ``dones`` and a worker that has seen the count reads them.
+Memory order: a part's writes must be visible to a worker that has seen its count in ``dones``.
+On x86-64 each atomic is a locked instruction, a full barrier, and the tests compare the results bit
+for bit with a one-thread run; on arm64 that relies on the ordering Taichi gives its atomics, which
+was not checked (no such machine here).
 """
 import taichi as ti
 
