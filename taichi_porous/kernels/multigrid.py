@@ -651,7 +651,8 @@ class Hierarchy:
         ``small_cycle_body(0, 1, ...)`` whoever does which part: no step has a sum. Steps of a
         level visit (``step``): 2 nu half sweeps, the restriction, (the coarser visits), the
         prolongation, 2 nu half sweeps. One phase site for every step keeps the kernel's code (and
-        its compile time: 2.3x with a site per step) small."""
+        its compile time) small: a first city solve on an empty cache took 26 s with a site per step,
+        17 s with one (12-21, Taichi's CFG pass still on)."""
         w = ti.cast(omega, self.real)
         bottom = self.n_levels[None] - 1
         l, step = 0, 0
@@ -720,10 +721,11 @@ class Hierarchy:
                                         or (level == 0 and lv[0].cells <= self.fuse_whole_max_cells))
 
     def split_phases_bound(self) -> int:
-        """At least the phases of one MGPCG iteration of ``split_cycle_body`` (4 of them outside the
-        cycle) and of the setup and residuals before and after (``setup_body``: one per level): a
-        level visited v <= gamma^l times has 4 nu + 2 phases per visit, the coarsest 1."""
-        phases, visits = 4 + 3 + len(self.levels), 1
+        """At least the phases of one MGPCG iteration of ``split_cycle_body`` plus the final
+        residual's (``_pcg_fused``: 4 + 1 of them outside the cycle): a level visited
+        v <= gamma^l times has 4 nu + 2 phases per visit, the coarsest 1. (``setup_body`` and the
+        initial residual, one phase per level and one, are a launch of their own.)"""
+        phases, visits = 4 + 1, 1
         for lay in self.levels[:-1]:
             phases += visits * (4 * self.nu + 2)
             visits *= max(1, self.gamma)

@@ -304,17 +304,16 @@ class _Workspace:
         its two halves' (i < nx/2, i >= nx/2) in that order, so the result is the same whatever the
         thread count. ``fresh``: the first launch of a solve (after ``_prepare_fused``), with no
         previous direction; ``rz0``: the previous launch's r.z; ``h0``: the initial relative
-        residual. Stops after
-        an iteration whose relative residual is <= tol or not <= DIVERGED x max(h0, 1) (divergence
-        or NaN: the host raises) or on breakdown. Writes pcg_history (relative residuals) and
-        pcg_state (r.z, p.Ap, breakdown, iterations, -, final true relative residual)."""
+        residual. Stops after an iteration whose relative residual is <= tol or not <= DIVERGED x
+        max(h0, 1) (divergence or NaN: the host raises) or on breakdown. Writes pcg_history
+        (relative residuals) and pcg_state (r.z, p.Ap, breakdown, iterations, -, final true
+        relative residual; slot 4 is ``_prepare_fused``'s initial one)."""
         for t in range(PARTS * runtime.CPU_TASK_ITEMS):
             if t % runtime.CPU_TASK_ITEMS == 0:
                 wk = t // runtime.CPU_TASK_ITEMS
                 g = self.mg.geoms[0]
                 whole = g[1] * g[2] * g[3] < split_min_cells
-                start = h0
-                limit = DIVERGED * ti.max(start, 1.0)
+                limit = DIVERGED * ti.max(h0, 1.0)
                 rz, pq = rz0, ti.f64(0.0)
                 first, done, broke = fresh, 0, 0
                 while done < steps:
