@@ -42,8 +42,9 @@ class Plan:
         return next(a for a in self.agents if a.id == agent_id)
 
     def to_dict(self) -> dict:
-        def rows(p):
-            return [None if not np.all(np.isfinite(r)) else [round(float(v), 9) for v in r] for r in p]
+        def rows(p):  # one pass over the array for the finite test (a call per row took 8 s for 1000 agents)
+            finite = np.isfinite(p).all(axis=1).tolist()
+            return [[round(v, 9) for v in r] if f else None for r, f in zip(np.asarray(p, float).tolist(), finite)]
 
         return {
             "schema": SCHEMA,
