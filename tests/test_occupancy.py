@@ -157,6 +157,44 @@ def test_count_is_sum_of_scratches_and_remove(column_loops, clear):
     assert not occ.count_numpy().any()
 
 
+@pytest.mark.parametrize("column_loops", [False, True])
+@pytest.mark.parametrize("planar", [False, True])
+def test_snapshot_puts_back_the_same_marks(column_loops, planar):
+    """``add_scratch(snapshot=True)`` copies the scratch out in its pass; ``restore`` gives the
+    same cells and boxes as marking again, so a count built from restored sets is the same."""
+    rng = np.random.default_rng(5)
+    grid = _grid(planar)
+    occ = _occupancy(grid, K, column_loops)
+    agents = [_agent(rng, grid) for _ in range(3)]
+    radius = 0.7
+    kept, scratches, boxes = [], [], []
+    for a in agents:
+        occ.mark(*a, radius)
+        scratches.append(occ.scratch_numpy())
+        boxes.append((occ._box(), occ.scratch_slab_boxes(0, K)))
+        version = occ.version
+        kept.append(occ.add_scratch(+1, clear=True, snapshot=True))
+        assert occ.version != version and not occ.scratch_numpy().any()
+    assert kept[0].cells.size == scratches[0].sum() > 0
+    total = occ.count_numpy()
+    np.testing.assert_array_equal(total, np.sum(scratches, axis=0))
+    occ.mark(*agents[2], radius)  # restore replaces whatever the scratch holds
+    for i in (1, 0, 2):
+        occ.restore(kept[i])
+        np.testing.assert_array_equal(occ.scratch_numpy(), scratches[i])
+        assert occ._box() == boxes[i][0]
+        np.testing.assert_array_equal(occ.scratch_slab_boxes(0, K), boxes[i][1])
+        occ._box_known = False  # the device's box, not the host's copy
+        assert occ._box() == boxes[i][0]
+        occ.add_scratch(-1, clear=True)
+    assert not occ.count_numpy().any() and not occ.scratch_numpy().any()
+    occ.clear_scratch()
+    empty = occ.add_scratch(+1, clear=True, snapshot=True)  # nothing marked: an empty copy
+    assert empty.box is None and empty.cells.size == 0
+    occ.restore(empty)
+    assert not occ.scratch_numpy().any() and occ._box() is None
+
+
 def test_mark_clears_unless_accumulate():
     rng = np.random.default_rng(4)
     grid = _grid(True)
@@ -289,6 +327,11 @@ def test_tracked_window_fraction_follows_adds_and_removals(column_loops, clear):
     occ.track(0, 3)  # recounted from the grid
     assert np.allclose(occ.occupied_fraction(0, 3), (count[0:3] > 0).mean(axis=0))
     assert np.allclose(occ.occupied_fraction(2, 6), (count[2:6] > 0).mean(axis=0))  # untracked
+    for window in ((0, 3), (2, 6)):  # a risk field: gain x the fraction, at most 1, tracked or not
+        fraction = occ.occupied_fraction(*window)
+        risk = occ.occupied_fraction(*window, gain=2.5)
+        assert risk.dtype == np.float32 and (risk == 1.0).any() and ((risk > 0) & (risk < 1)).any()
+        np.testing.assert_array_equal(risk, np.clip(2.5 * fraction, 0.0, 1.0))
 
 
 @pytest.mark.parametrize("planar", [True, False])

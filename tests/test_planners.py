@@ -243,6 +243,24 @@ def test_an_agent_covered_at_an_update_holds_its_trajectory_and_the_plan_stays_s
     assert {"separation", "clearance", "speed_max", "speed_min", "turn_rate", "climb"} <= checked
 
 
+def test_kept_marks_give_the_same_plan_as_marking_again():
+    """Decentralized planning with updates puts an agent's set back from its copy (rounds and
+    placement passes, ``PlannerOptions.cache_marks``) instead of marking it again: the same plan."""
+    from dataclasses import replace
+
+    from conftest import assert_same_plan
+    from taichi_porous.bench.scenarios import random_city
+    from taichi_porous.planning import decentralized
+
+    s = scenario.from_dict(random_city(12, 2, cells=(48, 48, 8), size=(800.0, 800.0, 120.0), towers=8,
+                                       departure_window=30.0, start_spacing=80.0, after_arrival="remove"))
+    options = _planner_options(16, 15.0, 0.1)
+    kept = decentralized.plan(s, options).plan
+    again = decentralized.plan(s, replace(options, cache_marks=False)).plan
+    assert kept.metrics["marks"]["restored"] > 0 and "marks" not in again.metrics
+    assert_same_plan(kept, again)
+
+
 def test_a_waiting_agent_gets_one_map_only_family_and_is_known_an_update_before_it_departs():
     """With updates, an agent waiting at its start has one map-only (round 0) family, a function
     of the agent alone while it waits; it is planned from the epoch whose read window its set

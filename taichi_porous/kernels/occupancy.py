@@ -21,12 +21,15 @@ box of everything marked is kept, and the box of each slab's marks, so ``add_scr
 
 Memory is O(K * cells) whatever the number of agents: one count grid ``count[k, i, j, l]`` (int16
 by default: exact while at most 32767 agents are added, which ``add_scratch`` enforces) and one
-uint8 scratch holding a single agent's marks. Per-agent sets are never stored; an agent's own set
-is re-marked into the scratch when it is needed (``forbidden``).
+uint8 scratch holding a single agent's marks. A caller may keep an agent's set as a sparse copy
+(``Marks``, 4 bytes per marked (slab, cell) pair, copied out by the ``add_scratch`` pass) and
+``restore`` it into the scratch instead of marking it again: marking writes each cell once per
+vertex ball that reaches it (tens of times), a restore once.
 """
 
 import collections
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import taichi as ti
@@ -36,6 +39,23 @@ from ..grid import Grid
 
 _COUNT_TYPES = {"int16": (ti.i16, 2, np.iinfo(np.int16).max), "int32": (ti.i32, 4, np.iinfo(np.int32).max)}
 _BIG = np.iinfo(np.int32).max
+
+
+@dataclass(frozen=True)
+class Marks:
+    """A copy of one agent's scratch marks (``Occupancy.snapshot``): cells (n,) int32 flat indices
+    ((k * nx + i) * ny + j) * nz + l of the marked (slab, cell) pairs, box the inclusive
+    (k0, k1, i0, i1, j0, j1, l0, l1) of all of them (None: nothing marked), and slab_boxes
+    (k1 - k0 + 1, 6) the per-slab boxes from first_slab = k0 on."""
+
+    cells: np.ndarray
+    box: tuple | None
+    first_slab: int
+    slab_boxes: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return self.cells.nbytes + self.slab_boxes.nbytes
 
 
 @ti.data_oriented
@@ -79,6 +99,8 @@ class Occupancy:
         # cells' number of slabs held in the tracked window [track[0], track[1]) (``track``), kept
         # by _add, so that ``occupied_fraction`` of that window reads one grid, not K of them
         self.held = make(ti.i32, grid.shape)
+        self._cells_out = make(ti.i32, (1,))  # cells copied out by ``_add``
+        self._no_cells = np.empty(1, np.int32)  # ``_add``'s output when it copies nothing
         self._tree = builder.finalize()
         self.track_window = (0, 0)
         # Grid constants are baked into the kernels (they are fixed per instance).
@@ -89,6 +111,9 @@ class Occupancy:
         self._real = runtime.real_dtype()
         self._cpu = runtime.ensure().cpu  # slab by slab (``_for_marked``)
         self._added = 0  # net number of add_scratch(+1) calls: bounds every count
+        self.version = 0  # changes whenever the scratch may have (a caller's test that it holds what it marked)
+        # a snapshot's flat int32 indices reach every (slab, cell) pair
+        self.can_snapshot = self.capacity * grid.cells < 2**31
         self._box_known, self._box_value = False, None  # the host's copy of ``box`` (``_box``)
         self.reset()
 
@@ -140,23 +165,38 @@ class Occupancy:
             raise ValueError(f"radius must be finite and >= 0, got {radius}")
         if not accumulate:
             self.clear_scratch()
+        self.version += 1
         if verts.shape[0] and verts.shape[1]:
             self._box_known = False
             self._mark(verts, cnt, arcs, win, _spans(win), radius + self._half_diag)
 
-    def add_scratch(self, sign: int = 1, clear: bool = False) -> None:
+    def add_scratch(self, sign: int = 1, clear: bool = False, snapshot: bool = False) -> Marks | None:
         """count += sign * scratch (sign = +1 adds the scratch's agent, -1 removes it); with
-        ``clear``, then ``clear_scratch`` in the same pass over the cells."""
+        ``clear``, then ``clear_scratch`` in the same pass over the cells. With ``snapshot``, the
+        same pass copies the scratch's marks out, and they are returned (``restore`` puts them
+        back: a set marked once need not be marked again; marking costs a ball per vertex and
+        slab, the copy one store per marked cell)."""
         if sign not in (1, -1):
             raise ValueError(f"sign must be +1 or -1, got {sign}")
         if sign > 0 and self._added + 1 > self.max_agents:
             raise OverflowError(f"more than {self.max_agents} agents in the count grid; use count_dtype='int32'")
+        if snapshot and not self.can_snapshot:
+            raise ValueError(f"{self.capacity} slabs x {self.grid.cells} cells: past the int32 indices of a snapshot")
         box = self._box()
+        marks = Marks(np.empty(0, np.int32), None, 0, np.empty((0, 6), np.int32)) if snapshot else None
         if box is not None:
-            self._add(sign, *self.track_window, *box[:6], bool(clear))  # z from each slab's box
+            if snapshot:
+                rows = self.scratch_slab_boxes(box[0], box[1] + 1)
+                extent = np.maximum(rows[:, 1::2] - rows[:, 0::2] + 1, 0)
+                out = np.empty(int(extent.prod(axis=1).sum()), np.int32)
+                n = self._add(sign, *self.track_window, *box[:6], bool(clear), True, out)
+                marks = Marks(out[:n].copy(), box, box[0], rows)
+            else:
+                self._add(sign, *self.track_window, *box[:6], bool(clear), False, self._no_cells)
         self._added += sign
         if clear:
             self._empty_box()
+        return marks
 
     def track(self, first: int, last: int) -> None:
         """Keep, from now on, each cell's number of slabs in [first, last) that the count holds,
@@ -174,15 +214,36 @@ class Occupancy:
             self._clear(*box[:6])
         self._empty_box()
 
-    def occupied_fraction(self, first: int, last: int, minus_scratch: bool = False) -> np.ndarray:
+    def restore(self, marks: Marks) -> None:
+        """Replace the scratch by ``marks`` (from ``add_scratch(snapshot=True)`` on this instance
+        since its last ``use``)."""
+        self.clear_scratch()
+        if marks.box is not None:
+            self._restore(marks.cells, np.asarray(marks.box, np.int32), marks.first_slab, marks.slab_boxes)
+            self._box_known, self._box_value = True, marks.box
+        self.version += 1
+
+    def occupied_fraction(self, first: int, last: int, minus_scratch: bool = False, gain: float = 1.0) -> np.ndarray:
         """(nx, ny, nz) float32: the fraction of slabs [first, last) in which a cell is held by the
-        count grid (minus the scratch when asked), in one kernel over the cells."""
+        count grid (minus the scratch when asked), times ``gain`` and at most 1 (a risk field), in
+        one kernel over the cells."""
         first, last = self._window(first, last)
         if (first, last) == self.track_window and not minus_scratch:
-            return (self.held.to_numpy() / np.float32(last - first)).astype(np.float32)
+            # a table of the value per count of held slabs (the float32 arithmetic of the numpy
+            # expression over the cells), looked up per cell: one pass, no division
+            fraction = (np.arange(last - first + 1, dtype=np.int32) / np.float32(last - first)).astype(np.float32)
+            table = np.clip(gain * fraction, 0.0, 1.0).astype(np.float32)
+            out = np.empty(self.grid.shape, np.float32)
+            self._held_lookup(table, out)
+            return out
         out = np.zeros(self.grid.shape, np.float32)
         self._fraction(first, last, 1 if minus_scratch else 0, out)
-        return out
+        return out if gain == 1.0 else np.clip(gain * out, 0.0, 1.0).astype(np.float32)
+
+    @ti.kernel
+    def _held_lookup(self, table: ti.types.ndarray(dtype=ti.f32, ndim=1), out: ti.types.ndarray(dtype=ti.f32, ndim=3)):
+        for i, j, l in self.held:
+            out[i, j, l] = table[self.held[i, j, l]]
 
     def _window(self, first: int, last: int) -> tuple[int, int]:
         first = max(0, min(int(first), self.slabs - 1))
@@ -293,6 +354,7 @@ class Occupancy:
         if not (self._box_known and self._box_value is None):
             self._empty_boxes()
         self._box_known, self._box_value = True, None
+        self.version += 1
 
     # one launch each (a field's to_numpy / from_numpy costs ~10 x more, and these run per mark)
     @ti.kernel
@@ -395,8 +457,8 @@ class Occupancy:
         return (self.slab_box[k, 0] <= i <= self.slab_box[k, 1]) and (self.slab_box[k, 2] <= j <= self.slab_box[k, 3])
 
     @ti.func
-    def _for_marked(self, k0, k1, i0, i1, j0, j1, body: ti.template(), sign, t0, t1):
-        """``body(k, i, j, l, sign, t0, t1)`` on every cell of each slab's box in slabs [k0, k1]
+    def _for_marked(self, k0, k1, i0, i1, j0, j1, body: ti.template(), sign, t0, t1, out: ti.template()):
+        """``body(k, i, j, l, sign, t0, t1, out)`` on every cell of each slab's box in slabs [k0, k1]
         ((i0..i1, j0..j1): the box of all of them). On CPU the slabs are walked in turn, each over
         its own box (a set's slabs hold short stretches of it: their boxes add up to far fewer
         columns than K x the whole box; Taichi 1.7 gives a CPU thread at least 512 consecutive
@@ -407,23 +469,31 @@ class Occupancy:
                 for i, j in ti.ndrange((self.slab_box[k, 0], self.slab_box[k, 1] + 1),
                                        (self.slab_box[k, 2], self.slab_box[k, 3] + 1)):
                     for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                        body(k, i, j, l, sign, t0, t1)
+                        body(k, i, j, l, sign, t0, t1, out)
         else:
             for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
                 if self._in_slab_box(k, i, j):
                     for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                        body(k, i, j, l, sign, t0, t1)
+                        body(k, i, j, l, sign, t0, t1, out)
 
     @ti.func
-    def _add_cell(self, k, i, j, l, sign, t0, t1):
-        self._add_one(k, i, j, l, sign, t0, t1, False)
+    def _add_cell(self, k, i, j, l, sign, t0, t1, out: ti.template()):
+        self._add_one(k, i, j, l, sign, t0, t1, out, False, False)
 
     @ti.func
-    def _add_clear_cell(self, k, i, j, l, sign, t0, t1):
-        self._add_one(k, i, j, l, sign, t0, t1, True)
+    def _add_clear_cell(self, k, i, j, l, sign, t0, t1, out: ti.template()):
+        self._add_one(k, i, j, l, sign, t0, t1, out, True, False)
 
     @ti.func
-    def _add_one(self, k, i, j, l, sign, t0, t1, clear: ti.template()):
+    def _add_copy_cell(self, k, i, j, l, sign, t0, t1, out: ti.template()):
+        self._add_one(k, i, j, l, sign, t0, t1, out, False, True)
+
+    @ti.func
+    def _add_clear_copy_cell(self, k, i, j, l, sign, t0, t1, out: ti.template()):
+        self._add_one(k, i, j, l, sign, t0, t1, out, True, True)
+
+    @ti.func
+    def _add_one(self, k, i, j, l, sign, t0, t1, out: ti.template(), clear: ti.template(), copy: ti.template()):
         # each count cell has one writer, so a plain read-modify-write; held (per cell, over the
         # slabs [t0, t1)) is shared by the slabs, so atomic. Cells the scratch does not hold (most
         # of a box) are only read: a store would dirty their lines of the count grid (far larger
@@ -437,20 +507,43 @@ class Occupancy:
                 ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
             if ti.static(clear):
                 self.scratch[k, i, j, l] = ti.u8(0)
+            if ti.static(copy):
+                out[ti.atomic_add(self._cells_out[0], 1)] = self._flat(k, i, j, l)
 
     @ti.func
-    def _clear_cell(self, k, i, j, l, unused_sign, unused_t0, unused_t1):
+    def _clear_cell(self, k, i, j, l, unused_sign, unused_t0, unused_t1, unused_out: ti.template()):
         self.scratch[k, i, j, l] = ti.u8(0)
 
     @ti.kernel
     def _add(self, sign: ti.i32, t0: ti.i32, t1: ti.i32, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32,
-             j0: ti.i32, j1: ti.i32, clear: ti.template()):
-        self._for_marked(k0, k1, i0, i1, j0, j1, ti.static(self._add_clear_cell if clear else self._add_cell),
-                         sign, t0, t1)
+             j0: ti.i32, j1: ti.i32, clear: ti.template(), copy: ti.template(),
+             out: ti.types.ndarray(dtype=ti.i32, ndim=1)) -> ti.i32:
+        # copy: each marked cell's flat index into out (the scratch of one agent: ``Marks``)
+        self._cells_out[0] = 0
+        body = ti.static(((self._add_cell, self._add_copy_cell), (self._add_clear_cell, self._add_clear_copy_cell))
+                         [int(clear)][int(copy)])
+        self._for_marked(k0, k1, i0, i1, j0, j1, body, sign, t0, t1, out)
+        return self._cells_out[0]
 
     @ti.kernel
     def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32):
-        self._for_marked(k0, k1, i0, i1, j0, j1, self._clear_cell, 0, 0, 0)
+        self._for_marked(k0, k1, i0, i1, j0, j1, self._clear_cell, 0, 0, 0, self.held)
+
+    @ti.func
+    def _flat(self, k, i, j, l):
+        return ((k * self.grid.shape[0] + i) * self.grid.shape[1] + j) * self.grid.shape[2] + l
+
+    @ti.kernel
+    def _restore(self, cells: ti.types.ndarray(dtype=ti.i32, ndim=1), box: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                 k0: ti.i32, rows: ti.types.ndarray(dtype=ti.i32, ndim=2)):
+        nx, ny, nz = ti.static(self.grid.shape)
+        for t in range(cells.shape[0]):
+            f = cells[t]
+            self.scratch[f // (nx * ny * nz), f // (ny * nz) % nx, f // nz % ny, f % nz] = ti.u8(1)
+        for a in range(8):
+            self.box[a] = box[a]
+        for k, a in ti.ndrange(rows.shape[0], 6):
+            self.slab_box[k0 + k, a] = rows[k, a]
 
     @ti.kernel
     def _forbidden(self, verts: ti.types.ndarray(ndim=3), cnt: ti.types.ndarray(ndim=1),

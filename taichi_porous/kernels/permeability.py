@@ -87,7 +87,7 @@ def permeability(risk: np.ndarray | None, solid: np.ndarray, kappa_solid: float 
         risk = np.ascontiguousarray(risk)
         if risk.shape != solid.shape or risk.dtype.kind != "f":
             raise ValueError(f"risk: expected a float array of shape {solid.shape}, got {risk.dtype} {risk.shape}")
-        if not (np.isfinite(risk).all() and risk.min() >= 0.0 and risk.max() <= 1.0):
+        if risk.size and not (risk.min() >= 0.0 and risk.max() <= 1.0):  # NaN fails either (min and max keep it)
             raise ValueError("risk: expected finite values in [0, 1]")
     else:
         risk = np.zeros((1, 1, 1), out.dtype)

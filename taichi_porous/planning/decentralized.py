@@ -43,8 +43,8 @@ from .prediction import epoch_times
 from .result import PlanResult, assemble
 from .sequential import priority_order
 from ..engine import FamilyTask, Local
-from .single import (AgentState, Context, PlannerOptions, choose, conflict_slab, continuation, flight_slabs,
-                     forbidden_for, mark, mark_choice, record_prediction, shared_family)
+from .single import (AgentState, Context, PlannerOptions, add, choose, conflict_slab, continuation, flight_slabs,
+                     forbidden_for, forget_marks, mark, mark_choice, record_prediction, shared_family)
 
 
 _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
@@ -53,8 +53,7 @@ _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent 
 def _others_risk(ctx, first_slab: int, last_slab: int, gain: float) -> np.ndarray:
     """Risk (nx, ny, nz) in [0, 1]: the fraction of slabs [first, last) in which the count grid
     (the others' prediction sets: the caller has taken the agent's own out) holds a cell, x gain."""
-    frac = ctx.occupancy.occupied_fraction(first_slab, last_slab)
-    return np.clip(gain * frac, 0.0, 1.0).astype(np.float32)
+    return ctx.occupancy.occupied_fraction(first_slab, last_slab, gain=gain)
 
 
 def _boxes_meet(a: np.ndarray, b: np.ndarray) -> bool:
@@ -136,6 +135,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         raise ValueError(f"round_batch must be >= 1, not {options.round_batch}")
     engine = engine or Local()
     ctx = Context.build(scenario, options)
+    ctx.cache_marks = options.cache_marks
     by_priority = options.yield_to == "priority"
     rank = {a.id: r for r, a in enumerate(priority_order(scenario, order))}
     agents = list(scenario.agents)
@@ -171,6 +171,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                   and a.id not in grounded]
         for s in states.values():
             s.time = t_u
+        forget_marks(ctx)  # the sets of the last epoch (its states)
         commit_end_slab = ctx.slabs.index(t_end - 1e-9) + 1
         lookahead_end_slab = hard_end_slab(ctx.slabs, t_end, interval, horizon)
         # the near future whose prediction sets steer the fields: commit window and the next one
@@ -224,18 +225,18 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             ctx.occupancy.track(ctx.slabs.index(t_u), risk_end_slab)  # the window every risk field reads
             for a in active:
                 mark(ctx, a, states[a.id], shared[a.id])
-                ctx.occupancy.add_scratch(+1, clear=True)
+                add(ctx, +1)
 
         risk_slabs = slice(ctx.slabs.index(t_u), risk_end_slab)
 
         def take_out(a, marked=False):  # the count without a's set (``marked``: the scratch holds it)
             if not marked:
                 mark(ctx, a, states[a.id], shared[a.id])
-            ctx.occupancy.add_scratch(-1, clear=True)
+            add(ctx, -1)
 
         def put_in(a):
             mark(ctx, a, states[a.id], shared[a.id])
-            ctx.occupancy.add_scratch(+1, clear=True)
+            add(ctx, +1)
 
         def in_conflict(a):
             """Whether a's field is steered this round; leaves a's set in the scratch. Without
@@ -473,7 +474,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 if by_priority:
                     with ctx.timer.phase("prediction_sets"):
                         mark(ctx, a, st, shared[a.id])
-                        ctx.occupancy.add_scratch(+1, clear=True)
+                        add(ctx, +1)
             if held and not placed:
                 _mark_kept(ctx, held, t_u)
             if to_keep:  # whatever else failed on this pass is tried again with them kept

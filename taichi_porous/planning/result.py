@@ -84,6 +84,8 @@ def assemble(ctx, method: str, pieces: dict, states: dict, failures: list) -> Pl
     }
     if any(ctx.steering.values()):  # decentralized rounds: fields re-solved (steered) or kept
         metrics["steering"] = dict(ctx.steering)
+    if ctx.mark_counts["restored"]:  # sets put back from their copies instead of marked again
+        metrics["marks"] = dict(ctx.mark_counts)
     status = "infeasible" if failures else "solved"
     plan = Plan(scn.name, method, status, t, tuple(agents), tuple(failures), metrics, {})
     return PlanResult(plan, dict(ctx.timer.seconds), inspection_of(ctx))

@@ -21,6 +21,9 @@ from .paths import Family, arc_lengths, build_family, resample
 from .prediction import Slabs, mark_radius, plan_slabs, windows
 
 
+MARKS_BUDGET = 1 << 30  # bytes of sets ``mark`` keeps (one per agent: ~0.2-0.3 MB each on the bench cities)
+
+
 @dataclass(frozen=True)
 class PlannerOptions:
     field: FieldOptions = FieldOptions()
@@ -52,6 +55,9 @@ class PlannerOptions:
     # source moves), but turning it off gives other plans, and on the 1000-agent bench scale city
     # (seed 0) that plan stopped at t = 150 s (an agent in the air left covered): README, Solver notes
     warm_start: bool = True
+    # decentralized: an agent's set marked once is copied out and put back while its family and
+    # state stay (rounds and placement passes mark each family several times); the same plans
+    cache_marks: bool = True
 
 
 @dataclass
@@ -113,6 +119,13 @@ class Context:
     steering: dict = field(default_factory=lambda: {"steered": 0, "kept": 0, "adopted": 0})
     warm_starts: dict = field(default_factory=dict)  # (agent id, goal index) -> float32 last potential
     components: np.ndarray | None = None  # int labels of the free cells' connected components (lazy)
+    # ``mark`` keeps each agent's last marked set (``occ.Marks``, copied out by the ``add`` after
+    # it) and puts it back instead of marking it again while the family and state are the same
+    cache_marks: bool = False
+    marks: dict = field(default_factory=dict)  # agent id -> (family, agent, state key, Marks)
+    marks_bytes: int = 0  # held by ``marks``, at most MARKS_BUDGET
+    mark_counts: dict = field(default_factory=lambda: {"marked": 0, "restored": 0})
+    pending_marks: tuple | None = None  # (agent id, family, agent, state key, occupancy version) of the last mark
 
     @staticmethod
     def build(scenario: Scenario, options: PlannerOptions, method: str = "decentralized") -> "Context":
@@ -221,14 +234,45 @@ def continuation(ctx: Context, choice: Choice, t: float) -> Family:
 
 
 def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
-    """Mark the agent's prediction set for ``fam`` into the occupancy scratch (which it replaces)."""
+    """Mark the agent's prediction set for ``fam`` into the occupancy scratch (which it replaces);
+    with ``ctx.cache_marks``, put back the copy of the same set when there is one (``add``)."""
+    ctx.pending_marks = None
     if fam.size == 0:
         ctx.occupancy.clear_scratch()  # an empty set: the scratch must not keep the previous agent's
+        return
+    # the set is a function of the family and of the agent and state through its windows
+    state_key = (state.time, state.airborne, state.arrived)
+    kept = ctx.marks.get(agent.id) if ctx.cache_marks else None
+    if kept is not None and kept[0] is fam and kept[1] is agent and kept[2] == state_key:
+        ctx.occupancy.restore(kept[3])
+        ctx.mark_counts["restored"] += 1
         return
     p = fam.vertices.shape[1]
     arc = (fam.arc_step[:, None] * np.arange(p)[None, :]).astype(np.float32)
     ctx.occupancy.mark(fam.vertices.astype(np.float32), np.full(fam.size, p, np.int32), arc,
                        family_windows(ctx, agent, state, fam), ctx.radius)
+    ctx.mark_counts["marked"] += 1
+    if ctx.cache_marks and ctx.occupancy.can_snapshot:
+        ctx.pending_marks = (agent.id, fam, agent, state_key, ctx.occupancy.version)
+
+
+def add(ctx: Context, sign: int) -> None:
+    """count += sign x scratch, the scratch cleared; a set ``mark`` has just marked is copied out
+    in the same pass, for ``mark`` to put back."""
+    pending, ctx.pending_marks = ctx.pending_marks, None
+    copy = (pending is not None and pending[4] == ctx.occupancy.version  # the scratch is still that set
+            and ctx.marks_bytes < MARKS_BUDGET)
+    marks = ctx.occupancy.add_scratch(sign, clear=True, snapshot=copy)
+    if copy:
+        old = ctx.marks.get(pending[0])
+        ctx.marks_bytes += marks.nbytes - (old[3].nbytes if old is not None else 0)
+        ctx.marks[pending[0]] = (*pending[1:4], marks)
+
+
+def forget_marks(ctx: Context) -> None:
+    """Drop every kept set (``mark``)."""
+    ctx.marks.clear()
+    ctx.marks_bytes = 0
 
 
 def family_windows(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> np.ndarray:
