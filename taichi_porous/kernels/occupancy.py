@@ -43,7 +43,8 @@ _BIG = np.iinfo(np.int32).max
 
 @dataclass(frozen=True)
 class Marks:
-    """A copy of one agent's scratch marks (``Occupancy.snapshot``): cells (n,) int32 flat indices
+    """A copy of one agent's scratch marks (``Occupancy.add_scratch(snapshot=True)``; ``restore``
+    puts it back): cells (n,) int32 flat indices
     ((k * nx + i) * ny + j) * nz + l of the marked (slab, cell) pairs, box the inclusive
     (k0, k1, i0, i1, j0, j1, l0, l1) of all of them (None: nothing marked), and slab_boxes
     (k1 - k0 + 1, 6) the per-slab boxes from first_slab = k0 on."""
