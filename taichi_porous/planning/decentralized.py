@@ -135,7 +135,6 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         raise ValueError(f"round_batch must be >= 1, not {options.round_batch}")
     engine = engine or Local()
     ctx = Context.build(scenario, options)
-    ctx.cache_marks = options.cache_marks
     by_priority = options.yield_to == "priority"
     rank = {a.id: r for r, a in enumerate(priority_order(scenario, order))}
     agents = list(scenario.agents)

@@ -55,8 +55,9 @@ class PlannerOptions:
     # source moves), but turning it off gives other plans, and on the 1000-agent bench scale city
     # (seed 0) that plan stopped at t = 150 s (an agent in the air left covered): README, Solver notes
     warm_start: bool = True
-    # decentralized: an agent's set marked once is copied out and put back while its family and
-    # state stay (rounds and placement passes mark each family several times); the same plans
+    # an agent's set marked once is copied out by the ``add`` after it and put back while its family
+    # and state stay (the decentralized planner's rounds and placement passes mark each family
+    # several times; the other planners do not ``add``, so nothing is copied); the same plans
     cache_marks: bool = True
 
 
@@ -121,7 +122,7 @@ class Context:
     components: np.ndarray | None = None  # int labels of the free cells' connected components (lazy)
     # ``mark`` keeps each agent's last marked set (``occ.Marks``, copied out by the ``add`` after
     # it) and puts it back instead of marking it again while the family and state are the same
-    cache_marks: bool = False
+    # (``PlannerOptions.cache_marks``)
     marks: dict = field(default_factory=dict)  # agent id -> (family, agent, state key, Marks)
     marks_bytes: int = 0  # held by ``marks``, at most MARKS_BUDGET
     mark_counts: dict = field(default_factory=lambda: {"marked": 0, "restored": 0})
@@ -235,14 +236,14 @@ def continuation(ctx: Context, choice: Choice, t: float) -> Family:
 
 def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
     """Mark the agent's prediction set for ``fam`` into the occupancy scratch (which it replaces);
-    with ``ctx.cache_marks``, put back the copy of the same set when there is one (``add``)."""
+    with ``cache_marks``, put back the copy of the same set when there is one (``add``)."""
     ctx.pending_marks = None
     if fam.size == 0:
         ctx.occupancy.clear_scratch()  # an empty set: the scratch must not keep the previous agent's
         return
     # the set is a function of the family and of the agent and state through its windows
     state_key = (state.time, state.airborne, state.arrived)
-    kept = ctx.marks.get(agent.id) if ctx.cache_marks else None
+    kept = ctx.marks.get(agent.id) if ctx.options.cache_marks else None
     if kept is not None and kept[0] is fam and kept[1] is agent and kept[2] == state_key:
         ctx.occupancy.restore(kept[3])
         ctx.mark_counts["restored"] += 1
@@ -252,7 +253,7 @@ def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
     ctx.occupancy.mark(fam.vertices.astype(np.float32), np.full(fam.size, p, np.int32), arc,
                        family_windows(ctx, agent, state, fam), ctx.radius)
     ctx.mark_counts["marked"] += 1
-    if ctx.cache_marks and ctx.occupancy.can_snapshot:
+    if ctx.options.cache_marks and ctx.occupancy.can_snapshot:
         ctx.pending_marks = (agent.id, fam, agent, state_key, ctx.occupancy.version)
 
 
