@@ -458,8 +458,9 @@ class Occupancy:
         return (self.slab_box[k, 0] <= i <= self.slab_box[k, 1]) and (self.slab_box[k, 2] <= j <= self.slab_box[k, 3])
 
     @ti.func
-    def _for_marked(self, k0, k1, i0, i1, j0, j1, body: ti.template(), sign, t0, t1, out: ti.template()):
-        """``body(k, i, j, l, sign, t0, t1, out)`` on every cell of each slab's box in slabs [k0, k1]
+    def _for_marked(self, k0, k1, i0, i1, j0, j1, body: ti.template(), sign, t0, t1, out: ti.template(),
+                    flags: ti.template()):
+        """``body(k, i, j, l, sign, t0, t1, out, flags)`` on every cell of each slab's box in slabs [k0, k1]
         ((i0..i1, j0..j1): the box of all of them). On CPU the slabs are walked in turn, each over
         its own box (a set's slabs hold short stretches of it: their boxes add up to far fewer
         columns than K x the whole box; Taichi 1.7 gives a CPU thread at least 512 consecutive
@@ -470,31 +471,17 @@ class Occupancy:
                 for i, j in ti.ndrange((self.slab_box[k, 0], self.slab_box[k, 1] + 1),
                                        (self.slab_box[k, 2], self.slab_box[k, 3] + 1)):
                     for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                        body(k, i, j, l, sign, t0, t1, out)
+                        body(k, i, j, l, sign, t0, t1, out, flags)
         else:
             for k, i, j in ti.ndrange((k0, k1 + 1), (i0, i1 + 1), (j0, j1 + 1)):
                 if self._in_slab_box(k, i, j):
                     for l in range(self.slab_box[k, 4], self.slab_box[k, 5] + 1):
-                        body(k, i, j, l, sign, t0, t1, out)
+                        body(k, i, j, l, sign, t0, t1, out, flags)
 
     @ti.func
-    def _add_cell(self, k, i, j, l, sign, t0, t1, out: ti.template()):
-        self._add_one(k, i, j, l, sign, t0, t1, out, False, False)
-
-    @ti.func
-    def _add_clear_cell(self, k, i, j, l, sign, t0, t1, out: ti.template()):
-        self._add_one(k, i, j, l, sign, t0, t1, out, True, False)
-
-    @ti.func
-    def _add_copy_cell(self, k, i, j, l, sign, t0, t1, out: ti.template()):
-        self._add_one(k, i, j, l, sign, t0, t1, out, False, True)
-
-    @ti.func
-    def _add_clear_copy_cell(self, k, i, j, l, sign, t0, t1, out: ti.template()):
-        self._add_one(k, i, j, l, sign, t0, t1, out, True, True)
-
-    @ti.func
-    def _add_one(self, k, i, j, l, sign, t0, t1, out: ti.template(), clear: ti.template(), copy: ti.template()):
+    def _add_cell(self, k, i, j, l, sign, t0, t1, out: ti.template(), flags: ti.template()):
+        """flags: (clear, copy), both static."""
+        clear, copy = ti.static(flags)
         # each count cell has one writer, so a plain read-modify-write; held (per cell, over the
         # slabs [t0, t1)) is shared by the slabs, so atomic. Cells the scratch does not hold (most
         # of a box) are only read: a store would dirty their lines of the count grid (far larger
@@ -512,7 +499,8 @@ class Occupancy:
                 out[ti.atomic_add(self._cells_out[0], 1)] = self._flat(k, i, j, l)
 
     @ti.func
-    def _clear_cell(self, k, i, j, l, unused_sign, unused_t0, unused_t1, unused_out: ti.template()):
+    def _clear_cell(self, k, i, j, l, unused_sign, unused_t0, unused_t1, unused_out: ti.template(),
+                    unused_flags: ti.template()):
         self.scratch[k, i, j, l] = ti.u8(0)
 
     @ti.kernel
@@ -521,14 +509,12 @@ class Occupancy:
              out: ti.types.ndarray(dtype=ti.i32, ndim=1)) -> ti.i32:
         # copy: each marked cell's flat index into out (the scratch of one agent: ``Marks``)
         self._cells_out[0] = 0
-        body = ti.static(((self._add_cell, self._add_copy_cell), (self._add_clear_cell, self._add_clear_copy_cell))
-                         [int(clear)][int(copy)])
-        self._for_marked(k0, k1, i0, i1, j0, j1, body, sign, t0, t1, out)
+        self._for_marked(k0, k1, i0, i1, j0, j1, self._add_cell, sign, t0, t1, out, (clear, copy))
         return self._cells_out[0]
 
     @ti.kernel
     def _clear(self, k0: ti.i32, k1: ti.i32, i0: ti.i32, i1: ti.i32, j0: ti.i32, j1: ti.i32):
-        self._for_marked(k0, k1, i0, i1, j0, j1, self._clear_cell, 0, 0, 0, self.held)
+        self._for_marked(k0, k1, i0, i1, j0, j1, self._clear_cell, 0, 0, 0, self.held, ())
 
     @ti.func
     def _flat(self, k, i, j, l):
