@@ -19,12 +19,15 @@ SLAB_SECONDS = click.option("--slab-seconds", type=click.FloatRange(min=0, min_o
                                  "one per time step for centralized and sequential; with updates, decentralized, "
                                  "at most 3 separations at v_max). Shorter slabs make the sets tighter (a slab's "
                                  "sweep is v_max x its length) at a cost in time and memory.")
-ROUND_UPDATE = click.option("--round-update", type=click.Choice(["sequential", "batched", "simultaneous"]),
-                            default="sequential", show_default=True,
-                            help="Decentralized family rounds: each steered field sees the sets replaced before it "
-                                 "(sequential), or consecutive agents whose sets are apart are steered together "
-                                 "(batched), or every field sees the previous round's (simultaneous); the last two "
-                                 "run a round's fields in parallel on --engine processes or ray.")
+ROUND_UPDATE = click.option("--round-update", type=click.Choice(["priority", "sequential", "batched", "simultaneous"]),
+                            default=None,
+                            help="Decentralized family rounds: each steered field sees the sets of the agents above "
+                                 "it (priority: the default with --update-interval and --yield-to priority, else "
+                                 "sequential), or every other set as replaced before it (sequential), or "
+                                 "consecutive agents whose sets "
+                                 "are apart are steered together (batched), or every field sees the previous "
+                                 "round's (simultaneous); the last two run a round's fields in parallel on "
+                                 "--engine processes or ray.")
 ROUNDS = click.option("--rounds", type=click.IntRange(1, 20), default=3, show_default=True,
                       help="Decentralized family rounds per planning epoch: the first from the map alone, each "
                            "later one steers the fields by the others' prediction sets.")
@@ -185,9 +188,10 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
 
 
 def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None,
-                     field_coarsen=1, slab_count=None, round_update="sequential", rounds=3):
+                     field_coarsen=1, slab_count=None, round_update=None, rounds=3):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
+
 
     return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate, coarsen=field_coarsen),
                           update_interval=update_interval, slab_count=slab_count,

@@ -17,8 +17,9 @@ its own family and picks its trajectory. It runs on the CPU with one thread in a
 reports wall time (warm, and the first run apart) and peak resident memory (``resources.peak_rss_bytes``, which
 includes the interpreter, numpy, Taichi and its compiler; the resident size right after
 initialisation is given as ``baseline_rss_bytes``). It replays the first family round of
-``planning.decentralized`` (families from the map alone); ``PlannerOptions.rounds`` > 1 re-solves every
-field once per extra round, multiplying the field time by that count.
+``planning.decentralized`` (families from the map alone); each later round re-solves the fields it
+steers (a sequential round at most every field once; with updates the one priority round those
+whose sets meet the ones above them), at most multiplying the field time by the rounds.
 
 Both return plain dicts (JSON-ready); ``format_profile`` renders either as a table.
 """

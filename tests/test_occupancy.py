@@ -195,6 +195,36 @@ def test_snapshot_puts_back_the_same_marks(column_loops, planar):
     assert not occ.scratch_numpy().any() and occ._box() is None
 
 
+@pytest.mark.parametrize("planar", [True, False])
+def test_add_marks_counts_a_copy_as_the_scratch_pass_does(planar):
+    """``add_marks`` adds a kept copy straight to the count: the same count and tracked window
+    (``occupied_fraction``) as adding the marked scratch, the scratch left as it was; -1 takes a
+    copy out again."""
+    rng = np.random.default_rng(6)
+    grid = _grid(planar)
+    occ = Occupancy(grid, K)
+    occ.track(1, K - 1)
+    agents = [_agent(rng, grid) for _ in range(3)]
+    kept = []
+    for a in agents:
+        occ.mark(*a, 0.7)
+        kept.append(occ.add_scratch(+1, clear=True, snapshot=True))
+    count, fraction = occ.count_numpy(), occ.occupied_fraction(1, K - 1)
+    assert (count > 1).any() and fraction.any()  # the sets overlap: held counts each cell once
+    occ.reset()
+    occ.mark(*agents[0], 0.7)
+    scratch = occ.scratch_numpy()
+    for m in kept:
+        occ.add_marks(m, +1)
+    np.testing.assert_array_equal(occ.count_numpy(), count)
+    np.testing.assert_array_equal(occ.occupied_fraction(1, K - 1), fraction)
+    np.testing.assert_array_equal(occ.scratch_numpy(), scratch)
+    for m in kept[1:]:
+        occ.add_marks(m, -1)
+    occ.add_scratch(-1, clear=True)  # the first one's through the scratch
+    assert not occ.count_numpy().any() and not occ.occupied_fraction(1, K - 1).any()
+
+
 def test_mark_clears_unless_accumulate():
     rng = np.random.default_rng(4)
     grid = _grid(True)

@@ -135,14 +135,19 @@ def _pair(crossing: bool):
                     "goal": [1.6, -1.5 if not crossing else 0.0, 0], **agent}, {"id": "b", **b, **agent}]})
 
 
-def test_each_round_with_updates_tests_every_moving_agent_once_per_epoch():
-    """--rounds 2 against the default 3 on two agents far apart: no field steered, half the
-    steering tests, the same plan."""
-    two, report, _ = run_plan(_pair(False), "decentralized", _planner_options(64, 1.0, 0.1, rounds=2), None)
-    three, _, _ = run_plan(_pair(False), "decentralized", _planner_options(64, 1.0, 0.1), None)
+@pytest.mark.parametrize("round_update, tests_per_round", [("sequential", 1), ("priority", 0)])
+def test_each_round_with_updates_tests_every_moving_agent_once_per_epoch(round_update, tests_per_round):
+    """--rounds 2 against the default 3 on two agents far apart: no field steered; a sequential
+    round tests every moving agent once (3 rounds: twice the tests of 2), priority rounds test it
+    once per epoch whatever the rounds (a second round would repeat the first); the same plan."""
+    two, report, _ = run_plan(_pair(False), "decentralized",
+                              _planner_options(64, 1.0, 0.1, rounds=2, round_update=round_update), None)
+    three, _, _ = run_plan(_pair(False), "decentralized", _planner_options(64, 1.0, 0.1, round_update=round_update),
+                           None)
     assert two.status == "solved" and report.ok
     assert two.metrics["steering"]["steered"] == three.metrics["steering"]["steered"] == 0
-    assert 2 * two.metrics["steering"]["kept"] == three.metrics["steering"]["kept"] > 0
+    kept = two.metrics["steering"]["kept"]
+    assert kept > 0 and three.metrics["steering"]["kept"] == kept + tests_per_round * kept
     assert np.array_equal(two.agent("a").positions, three.agent("a").positions)
 
 
@@ -159,6 +164,53 @@ def test_decentralized_rounds_steer_only_agents_without_a_clear_profile():
     assert cross.metrics["steering"]["steered"] >= 1
     assert cross.metrics["solver"]["solves"] == 2 + cross.metrics["steering"]["steered"]
     assert cross.status == "solved" and report.ok, cross.failures
+
+
+def test_priority_rounds_steer_an_agent_by_the_sets_above_it_only():
+    """With updates the default rounds are "priority": in the first epoch the crossing pair's
+    higher agent a has no set above it and is not steered, b (whose family crosses a's set) is.
+    With 2 s updates b's steered family is still covered there; promoted above a, it is placed
+    first and a is steered by b's set in that placement pass: the crossing is planned. Sequential
+    rounds steer a in the first epoch too (b's set is among the others')."""
+    steered, plans = {}, {}
+    for rounds in ("priority", "sequential"):
+        names = steered.setdefault(rounds, [])
+        options = _planner_options(64, 2.0, 0.1, round_update=None if rounds == "priority" else rounds)
+        plans[rounds], report, _ = run_plan(
+            _pair(True), "decentralized", options,
+            lambda msg: names.append(msg.rsplit(" ", 1)[-1]) if msg.startswith("epoch 1/") and ": field " in msg
+            and " round 1:" not in msg else None)
+        assert plans[rounds].status == "solved" and report.ok, (rounds, plans[rounds].failures)
+    assert steered["priority"] == ["b"] and plans["priority"].metrics["steering"]["resteered"] >= 1
+    assert "a" in steered["sequential"]
+
+
+def test_an_agent_in_the_air_continues_its_path_until_steered():
+    """With updates (``continue_in_air``) an agent in the air starts each epoch from the rest of
+    its last path: no map-only field is solved for it, only the fields that steer it; without the
+    option every epoch solves one from where it is. Both plans verify."""
+    from dataclasses import replace
+
+    from taichi_porous.engine import Local
+    from taichi_porous.planning import decentralized
+
+    for resume in (True, False):
+        tasks = []
+
+        class Counting(Local):
+            def families(self, ctx, batch, progress=None):
+                # one arrived holds at its goal: its family is that point (nothing solved)
+                tasks.extend(t.state.airborne for t in batch if t.risk is None and not t.state.arrived)
+                return super().families(ctx, batch, progress)
+
+        s = _pair(True)
+        result = decentralized.plan(s, replace(_planner_options(64, 2.0, 0.1), continue_in_air=resume),
+                                    engine=Counting())
+        assert result.plan.status == "solved" and verify.verify(s, result.plan).ok
+        assert tasks.count(False) == 2  # each agent's map-only family at its start
+        assert (tasks.count(True) == 0) if resume else (tasks.count(True) >= 2)
+        if resume:
+            assert result.plan.metrics["steering"]["continued"] >= 2
 
 
 def test_sequential_priority_order_is_respected():

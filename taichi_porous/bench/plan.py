@@ -42,7 +42,7 @@ def city_for(agents: int, city: dict) -> tuple[dict, float | None]:
 
 
 def case(agents: int, seed: int = 0, city: dict | None = None, update_interval=None, field_coarsen: int = 1,
-         round_update: str = "sequential", rounds: int = 3):
+         round_update: str | None = None, rounds: int = 3):
     """(scenario, planner options, departure window (s)) of ``agents`` UAVs in ``city`` (default
     ``PLAN_CITY``): the case a row of ``run`` plans."""
     from .. import scenario
@@ -107,7 +107,7 @@ def _one(agents: int, seed: int, update_interval, arch, city, engine_name, repea
 
 
 def run(agents=(10, 100), seed: int = 0, update_interval=None, arch=None, city=None, engines=("local",),
-        repeats: int = 1, field_coarsen: int = 1, round_update: str = "sequential", rounds: int = 3) -> dict:
+        repeats: int = 1, field_coarsen: int = 1, round_update: str | None = None, rounds: int = 3) -> dict:
     """One row per (N, engine), each in a fresh spawned process that plans ``repeats`` times and
     reports the last (with ``first_wall_seconds`` when repeats > 1); with two engines, the ratio of
     each N's wall time to the first engine's."""

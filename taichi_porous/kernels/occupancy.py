@@ -199,6 +199,18 @@ class Occupancy:
             self._empty_box()
         return marks
 
+    def add_marks(self, marks: Marks, sign: int = 1) -> None:
+        """count += sign x the set ``marks`` holds (from ``add_scratch(snapshot=True)`` on this
+        instance since its last ``use``), straight from its cells: the scratch is not touched, and
+        only the marked cells are (``add_scratch`` reads every cell of the set's slab boxes)."""
+        if sign not in (1, -1):
+            raise ValueError(f"sign must be +1 or -1, got {sign}")
+        if sign > 0 and self._added + 1 > self.max_agents:
+            raise OverflowError(f"more than {self.max_agents} agents in the count grid; use count_dtype='int32'")
+        if marks.cells.size:
+            self._add_cells(marks.cells, sign, *self.track_window)
+        self._added += sign
+
     def track(self, first: int, last: int) -> None:
         """Keep, from now on, each cell's number of slabs in [first, last) that the count holds,
         so that ``occupied_fraction(first, last)`` costs one pass over the cells (the planner asks
@@ -519,6 +531,19 @@ class Occupancy:
     @ti.func
     def _flat(self, k, i, j, l):
         return ((k * self.grid.shape[0] + i) * self.grid.shape[1] + j) * self.grid.shape[2] + l
+
+    @ti.kernel
+    def _add_cells(self, cells: ti.types.ndarray(dtype=ti.i32, ndim=1), sign: ti.i32, t0: ti.i32, t1: ti.i32):
+        # one set's cells are distinct, so each count cell has one writer; held is shared by the slabs
+        nx, ny, nz = ti.static(self.grid.shape)
+        for t in range(cells.shape[0]):
+            f = cells[t]
+            k, i, j, l = f // (nx * ny * nz), f // (ny * nz) % nx, f // nz % ny, f % nz
+            old = ti.cast(self.count[k, i, j, l], ti.i32)
+            c = old + sign
+            self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
+            if t0 <= k < t1 and (old > 0) != (c > 0):
+                ti.atomic_add(self.held[i, j, l], 1 if c > 0 else -1)
 
     @ti.kernel
     def _restore(self, cells: ti.types.ndarray(dtype=ti.i32, ndim=1), box: ti.types.ndarray(dtype=ti.i32, ndim=1),

@@ -17,6 +17,17 @@ pair suffices: the lower agent flies outside the higher one's set dilated by the
 higher one flies inside its own set, so the pair stays separated. The order is shared information,
 so the plan stays decentralized.
 
+Families come in rounds (``PlannerOptions.rounds``, ``round_update``): the first from the map
+alone, later ones steered by the others' sets as risk. With updates and by priority there is one
+"priority" round, in the placement's order: each agent is tested against the sets of those above
+it as they stand, and steered by them alone, so one pass steers each agent by what it must keep
+out of; an agent that finds no speed profile in a later placement pass (the sets above it
+changed: a promotion, a held trajectory) is steered by those placed above it then and tried
+again, once per pass. An agent in the air starts each epoch from the rest of its last path
+(``continue_in_air``): a one-candidate family every agent can rebuild, solved again only if the
+round steers it. Without updates the choices are final and made together, and only mutual
+(sequential) rounds, in which every field sees every other set, let a higher agent make room.
+
 At an update, an agent in the air whose new set is covered by higher ones (two UAVs closer than
 v_max x a slab overlap in slab sweeps, whatever their real distance) holds the trajectory it
 flies: its last choice, which every agent can rebuild like the family it came from. It ranks above
@@ -43,8 +54,9 @@ from .prediction import epoch_times
 from .result import PlanResult, assemble
 from .sequential import priority_order
 from ..engine import FamilyTask, Local
-from .single import (AgentState, Context, PlannerOptions, add, choose, conflict_slab, continuation, flight_slabs,
-                     forbidden_for, forget_marks, mark, mark_choice, record_prediction, shared_family)
+from .single import (AgentState, Context, PlannerOptions, add, choose, conflict_slab, continuation, family_windows,
+                     flight_slabs, forbidden_for, forget_marks, mark, mark_choice, put, reachable, record_prediction,
+                     shared_family)
 
 
 _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
@@ -129,8 +141,12 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     ``RayEngine``) computes the families, the planner does the rest in this process."""
     if options.yield_to not in ("priority", "all"):
         raise ValueError(f"yield_to must be 'priority' or 'all', not {options.yield_to!r}")
-    if options.round_update not in ("sequential", "simultaneous", "batched"):
-        raise ValueError(f"round_update must be 'sequential', 'simultaneous' or 'batched', not {options.round_update!r}")
+    if options.round_update not in (None, "priority", "sequential", "simultaneous", "batched"):
+        raise ValueError("round_update must be 'priority', 'sequential', 'simultaneous', 'batched' or None, "
+                         f"not {options.round_update!r}")
+    if options.round_update == "priority" and options.yield_to != "priority":
+        raise ValueError("round_update 'priority' steers each field by the sets of higher-priority agents: "
+                         "it needs yield_to 'priority'")
     if options.round_batch < 1:
         raise ValueError(f"round_batch must be >= 1, not {options.round_batch}")
     engine = engine or Local()
@@ -141,11 +157,20 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     step = scenario.time_step
     horizon = scenario.horizon
     interval, epochs = epoch_times(scenario, options.update_interval)
+    round_update = options.round_update or ("priority" if interval and by_priority else "sequential")
     states = {a.id: AgentState(ctx.planar_point(a.start), 0.0) for a in agents}
     pieces: dict[str, list] = {a.id: [] for a in agents}
     failures: list[dict] = []  # agents in the air without a plan: planning stops at the first
     grounded: dict[str, dict] = {}  # agent id -> why it never takes off
     waiting: dict[str, tuple] = {}  # agent id -> (agent, its round-0 (shared, own)) while on the ground
+    planned_for: dict = {}  # agent id -> the agent (its goal, deadline, limits) its last piece was planned for
+
+    def on_last_path(a):
+        """Whether a is in the air on a path planned for it as it now is: a landing order makes
+        another agent of it, whose goal the rest of that path does not lead to (a landing UAV that
+        hovers to turn starts its descent after the next update, so its old path stays the last
+        piece meanwhile)."""
+        return states[a.id].airborne and bool(pieces[a.id]) and planned_for.get(a.id) is a
     say = progress or (lambda msg: None)
 
     for e, t_u in enumerate(epochs):
@@ -202,56 +227,91 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         head = f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s round"
         # round 0 of an agent still waiting at its start is a function of the agent alone (its
         # state is its start, its flight starts at start_time): computed at its first epoch, reused
-        fresh = [a for a in active if states[a.id].airborne or waiting.get(a.id, (None,))[0] is not a]
+        # one in the air starts from the rest of its last path (``PlannerOptions.continue_in_air``)
+        resumed = {a.id for a in active if options.continue_in_air and on_last_path(a) and not states[a.id].arrived}
+        fresh = [a for a in active if a.id not in resumed
+                 and (states[a.id].airborne or waiting.get(a.id, (None,))[0] is not a)]
         tasks = [FamilyTask(a, states[a.id]) for a in fresh]
         computed = dict(zip((a.id for a in fresh),
                             engine.families(ctx, tasks, lambda aid: say(f"{head} 1: field {aid}"))))
         for a in active:
+            if a.id in resumed:
+                waiting.pop(a.id, None)
+                hold_course(a)
+                continue
             sh, ow = computed[a.id] if a.id in computed else waiting[a.id][1]
             if states[a.id].airborne:
                 waiting.pop(a.id, None)
             else:
                 waiting[a.id] = (a, (sh, ow))
             shared[a.id], own[a.id] = sh, ow
-            if ow.size == 0 and states[a.id].airborne and pieces[a.id] and not states[a.id].arrived \
-                    and a.id not in landing:
+            if ow.size == 0 and on_last_path(a) and not states[a.id].arrived:
                 # no new candidate from its state (typically: none turns off its heading within the
                 # limits): it keeps flying the rest of its last path, which every agent can rebuild
                 # (the last choice is a function of shared information like the family it came from)
                 hold_course(a)
+        by_rank = round_update == "priority"
         with ctx.timer.phase("aggregation"):
             ctx.occupancy.reset()
             ctx.occupancy.track(ctx.slabs.index(t_u), risk_end_slab)  # the window every risk field reads
-            for a in active:
-                mark(ctx, a, states[a.id], shared[a.id])
-                add(ctx, +1)
+            for a in active if not by_rank else ():  # priority rounds build the count as they go
+                put(ctx, a, states[a.id], shared[a.id], +1)
 
         risk_slabs = slice(ctx.slabs.index(t_u), risk_end_slab)
 
         def take_out(a, marked=False):  # the count without a's set (``marked``: the scratch holds it)
-            if not marked:
-                mark(ctx, a, states[a.id], shared[a.id])
-            add(ctx, -1)
+            if marked:
+                add(ctx, -1)
+            else:
+                put(ctx, a, states[a.id], shared[a.id], -1)
 
         def put_in(a):
-            mark(ctx, a, states[a.id], shared[a.id])
-            add(ctx, +1)
+            put(ctx, a, states[a.id], shared[a.id], +1)
 
-        def in_conflict(a):
-            """Whether a's field is steered this round; leaves a's set in the scratch. Without
-            updates, when no speed profile on its family keeps out of all the others' current sets
-            (steering serves to find one; the choice is final). With updates, when a vertex of its
-            family lies in a cell the others' sets hold in some slab of the steering window (at
-            all, whichever slab the agent is in then): the next epoch starts from where it then is, and
-            families steered apart leave room for it (measured: keeping those that merely had a
-            profile left the Fig. 11 pair covered at the first update). Either test is a function
-            of shared information like the rest; an empty family is steered."""
-            mark(ctx, a, states[a.id], shared[a.id])
+        def in_conflict(a, counted=True):
+            """Whether a's field is steered this round. ``counted``: the count holds a's set, which
+            is left in the scratch (the others' sets are the count minus the scratch); else the
+            count holds the others' only. Without updates, when no speed profile on its family
+            keeps out of the others' current sets (steering serves to find one; the choice is
+            final). With updates, when a vertex of its family lies in a cell the others' sets
+            hold in a slab of the steering window in which the agent can be at that vertex (its
+            own window there, one vertex either side): the next epoch starts from where it then
+            is, and families steered apart leave room for it (measured: keeping those that merely
+            had a profile left the Fig. 11 pair covered at the first update). Either test is a
+            function of shared information like the rest; an empty family is steered."""
+            if counted:
+                mark(ctx, a, states[a.id], shared[a.id])
             if interval:
                 fam = shared[a.id]
-                return fam.size == 0 or bool(forbidden_for(ctx, fam, slabs=(risk_slabs.start, risk_slabs.stop)).any())
-            forbidden = forbidden_for(ctx, own[a.id], agent=a, state=states[a.id])
+                if fam.size == 0:
+                    return True
+                forbidden = forbidden_for(ctx, fam, counted, slabs=(risk_slabs.start, risk_slabs.stop))
+                return bool((forbidden & reachable(family_windows(ctx, a, states[a.id], fam), fam)).any())
+            forbidden = forbidden_for(ctx, own[a.id], counted, agent=a, state=states[a.id])
             return own[a.id].size == 0 or choose(ctx, a, states[a.id], own[a.id], forbidden)[0] is None
+
+        def steer_by_priority(r):
+            """One "priority" round: in the placement's order (those holding at their goals, then
+            those in the air, then by rank), each agent is tested against the sets of those above
+            it as they now stand, which the count then holds, and steered by them alone; then its
+            set joins the count. These are the sets it must keep out of when it is placed."""
+            with ctx.timer.phase("aggregation"):
+                for a in active:
+                    if states[a.id].arrived:
+                        put_in(a)
+            for a in sorted(moving, key=lambda a: (not states[a.id].airborne, rank[a.id])):
+                with ctx.timer.phase("aggregation"):
+                    conflict = in_conflict(a, counted=False)
+                    if not conflict:
+                        put_in(a)
+                    else:
+                        risk = others_risk()
+                ctx.steering["steered" if conflict else "kept"] += 1
+                if conflict:
+                    say(f"{head} {r + 1}: field {a.id}")
+                    keep(a, *shared_family(ctx, a, states[a.id], risk))
+                    with ctx.timer.phase("aggregation"):
+                        put_in(a)
 
         def others_risk():
             return _others_risk(ctx, risk_slabs.start, risk_slabs.stop, options.risk_gain)
@@ -313,8 +373,11 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             flush()
 
         moving = [a for a in active if not states[a.id].arrived]
-        for r in range(1, max(1, options.rounds)):
-            if options.round_update == "simultaneous":
+        # a second priority round would test and steer every agent against the same sets again
+        for r in range(1, min(options.rounds, 2) if by_rank else options.rounds):
+            if by_rank:
+                steer_by_priority(r)
+            elif round_update == "simultaneous":
                 new = {}
                 with ctx.timer.phase("aggregation"):
                     steered = []
@@ -339,7 +402,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         take_out(a)
                         keep(a, *new[a.id])
                         put_in(a)
-            elif options.round_update == "batched":
+            elif round_update == "batched":
                 steer_in_batches(r)
             else:
                 for a in moving:
@@ -380,7 +443,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         n_commit = int(round(t_end / step) - round(t_u / step)) + 1  # samples of a held trajectory up to t_end
         first_slab = ctx.slabs.index(t_u)
         reorders = 0
-        for _ in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
+        resteered = {}  # agent id -> the placement pass that steered its field again
+        for placement in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
             choices, epoch_failures, to_keep, deferred = {}, [], [], set()
             placed = False
             if by_priority:
@@ -432,8 +496,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 if not st.arrived:
                     say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s: speed profile {a.id}")
                     with ctx.timer.phase("prediction_sets"):
-                        ctx.occupancy.clear_scratch()
-                        if not by_priority:
+                        if not by_priority:  # the count holds a's set: the scratch is subtracted
                             mark(ctx, a, st, shared[a.id])
                         fam = own[a.id]
                         # hard over the commit window and the next one (without updates, over the
@@ -445,8 +508,20 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         if interval:
                             end = min(end, lookahead_end_slab)
                         forbidden = forbidden_for(ctx, fam, own=not by_priority, slabs=(first, end))
-                        ctx.occupancy.clear_scratch()
                     choice, reason = choose(ctx, a, st, fam, forbidden)
+                    if (choice is None and by_rank and placement > 0 and resteered.get(a.id) != placement
+                            and options.rounds > 1 and t_end >= a.start_time):
+                        # the sets above it changed since its priority round (an agent promoted or
+                        # holding): it is steered by them as they now stand, and tried again
+                        resteered[a.id] = placement
+                        ctx.steering["resteered"] = ctx.steering.get("resteered", 0) + 1
+                        with ctx.timer.phase("aggregation"):
+                            risk = others_risk()
+                        keep(a, *shared_family(ctx, a, st, risk))
+                        fam = own[a.id]
+                        with ctx.timer.phase("prediction_sets"):
+                            forbidden = forbidden_for(ctx, fam, own=False, slabs=(first, end))
+                        choice, reason = choose(ctx, a, st, fam, forbidden)
                     if choice is None and t_end < a.start_time:
                         # it departs after the next update and plans again then, from the sets
                         # rebuilt there (a plan found now would not be flown either): not a
@@ -455,7 +530,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     elif choice is None:
                         if by_priority:
                             reason = reason.replace("covered by the others'", "covered by the higher-priority agents'")
-                            if st.airborne and pieces[a.id] and a.id not in landing:
+                            if on_last_path(a):
                                 if a.id not in refused:
                                     to_keep.append(a)  # placed on the next pass, above the flying ones
                                     continue
@@ -472,8 +547,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         choices[a.id] = choice
                 if by_priority:
                     with ctx.timer.phase("prediction_sets"):
-                        mark(ctx, a, st, shared[a.id])
-                        add(ctx, +1)
+                        put(ctx, a, st, shared[a.id], +1)
             if held and not placed:
                 _mark_kept(ctx, held, t_u)
             if to_keep:  # whatever else failed on this pass is tried again with them kept
@@ -500,9 +574,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         break
                     shrunk = True
                     above = active[:next(i for i, a in enumerate(active) if a.id == blocked) + 1]
-                    narrowed = [a for a in above if states[a.id].airborne and not states[a.id].arrived
-                                and pieces[a.id] and a.id not in continued and a.id not in kept
-                                and a.id not in landing]
+                    narrowed = [a for a in above if on_last_path(a) and not states[a.id].arrived
+                                and a.id not in continued and a.id not in kept]
                     if not narrowed:
                         break
                     for a in narrowed:
@@ -530,6 +603,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 continue  # not yet in the airspace: its state stays its start
             stop = min(t_end, c.arrival_time)
             pieces[a.id].append((t_u, stop, c))
+            planned_for[a.id] = a
             st.airborne = True
             if c.arrival_time <= t_end + 1e-9:
                 st.arrived, st.arrived_at = True, c.arrival_time

@@ -32,16 +32,24 @@ class PlannerOptions:
     slab_count: int | None = None  # target number of time slabs over the horizon (None: prediction.slab_target)
     update_interval: float | None = None  # s; None: one prediction-set computation at t = 0
     # family rounds per planning epoch: from round 2 on, each field is steered by the others'
-    # current sets. With updates 2 rounds took 0.68-0.73 of the time of 3 and landed about as many agents
-    # on the 100-agent bench scale city (588 against 598 over seeds 0-7), but at 300 agents (seed 0)
-    # an agent in the air was left covered at t = 120 s and planning stopped (38 arrived, against 147)
+    # current sets ("priority" rounds: one such round; a second would repeat it). Of sequential
+    # rounds with updates, 2 took 0.68-0.73 of the time of 3 and landed about as many agents on the
+    # 100-agent bench scale city (588 against 598 over seeds 0-7), but at 300 agents (seed 0) an
+    # agent in the air was left covered at t = 120 s and planning stopped (38 arrived, against 147)
     rounds: int = 3
-    # "sequential": a round's fields see the sets already replaced in it (Gauss-Seidel, in agent
-    # order); "simultaneous": every field of a round sees the previous round's (Jacobi: independent,
-    # so an engine runs them in parallel); "batched": sequential, except that consecutive steered
-    # agents whose sets are apart (no slab of the steering window where their boxes meet), at most
+    # None: "priority" with updates and yield_to "priority", else "sequential".
+    # "priority" (needs yield_to "priority"): in the placement's order, each field is steered by
+    # the sets of the agents above it only, as they stand after their own steering: the sets it
+    # must keep out of when placed (priority planning of the families; one round). Without updates
+    # the choices are final and made together, and only mutual rounds let a higher agent make room
+    # (the shipped city3d: its agent north covered under priority rounds, solved under
+    # sequential ones); with updates every choice is revised at the next one. "sequential": a
+    # round's fields see every other set, as already replaced in it (Gauss-Seidel, in agent order);
+    # "simultaneous": every field of a round sees the previous round's (Jacobi: independent, so an
+    # engine runs them in parallel); "batched": sequential, except that consecutive steered agents
+    # whose sets are apart (no slab of the steering window where their boxes meet), at most
     # round_batch of them, are steered together (block Gauss-Seidel: a batch runs in parallel)
-    round_update: str = "sequential"
+    round_update: str | None = None
     round_batch: int = 8
     risk_gain: float = 3.0
     risk_lookahead: float | None = None  # s of others' prediction sets that steer a field (default: 2 updates or a quarter of the horizon)
@@ -59,6 +67,10 @@ class PlannerOptions:
     # and state stay (the decentralized planner's rounds and placement passes mark each family
     # several times; the other planners do not ``add``, so nothing is copied); the same plans
     cache_marks: bool = True
+    # with updates, an agent in the air starts each epoch from the rest of its last path (a
+    # one-candidate family every agent can rebuild, ``continuation``) instead of a map-only field
+    # from where it is: its field is solved again only when a round steers it
+    continue_in_air: bool = True
 
 
 @dataclass
@@ -241,13 +253,12 @@ def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
     if fam.size == 0:
         ctx.occupancy.clear_scratch()  # an empty set: the scratch must not keep the previous agent's
         return
-    # the set is a function of the family and of the agent and state through its windows
-    state_key = (state.time, state.airborne, state.arrived)
-    kept = ctx.marks.get(agent.id) if ctx.options.cache_marks else None
-    if kept is not None and kept[0] is fam and kept[1] is agent and kept[2] == state_key:
-        ctx.occupancy.restore(kept[3])
+    kept = _kept_marks(ctx, agent, state, fam)
+    if kept is not None:
+        ctx.occupancy.restore(kept)
         ctx.mark_counts["restored"] += 1
         return
+    state_key = _state_key(state)
     p = fam.vertices.shape[1]
     arc = (fam.arc_step[:, None] * np.arange(p)[None, :]).astype(np.float32)
     ctx.occupancy.mark(fam.vertices.astype(np.float32), np.full(fam.size, p, np.int32), arc,
@@ -255,6 +266,31 @@ def mark(ctx: Context, agent: Agent, state: AgentState, fam: Family) -> None:
     ctx.mark_counts["marked"] += 1
     if ctx.options.cache_marks and ctx.occupancy.can_snapshot:
         ctx.pending_marks = (agent.id, fam, agent, state_key, ctx.occupancy.version)
+
+
+def _state_key(state: AgentState) -> tuple:
+    """What of the state a set depends on besides the family (through its windows)."""
+    return state.time, state.airborne, state.arrived
+
+
+def _kept_marks(ctx: Context, agent: Agent, state: AgentState, fam: Family):
+    """The copy of the agent's set for ``fam`` from ``state`` (``occ.Marks``) if one is kept."""
+    kept = ctx.marks.get(agent.id) if ctx.options.cache_marks else None
+    if kept is not None and kept[0] is fam and kept[1] is agent and kept[2] == _state_key(state):
+        return kept[3]
+    return None
+
+
+def put(ctx: Context, agent: Agent, state: AgentState, fam: Family, sign: int) -> None:
+    """count += sign x the agent's set for ``fam``: from its kept copy when there is one (the
+    scratch is left as it was), else marked (``mark``, then ``add``: the scratch is left clear)."""
+    kept = _kept_marks(ctx, agent, state, fam) if fam.size else None
+    if kept is not None:
+        ctx.occupancy.add_marks(kept, sign)
+        ctx.mark_counts["restored"] += 1
+        return
+    mark(ctx, agent, state, fam)
+    add(ctx, sign)
 
 
 def add(ctx: Context, sign: int) -> None:
@@ -410,13 +446,18 @@ def conflict_slab(ctx: Context, choice: Choice, own: bool = True, first: int = 0
     one vertex each side of a slab's arc window; None if there is none."""
     one = Family(choice.vertices[None], np.array([choice.arc_step]), np.array([choice.length]), np.zeros(1, int))
     forb = forbidden_for(ctx, one, own, slabs=(first, ctx.slabs.count if last is None else last))[0]  # (K, P)
-    win = trajectory_windows(ctx, None, choice)[0]
-    idx = np.arange(choice.vertices.shape[0])[None, :]
-    lo = np.floor(win[:, 0:1] / max(choice.arc_step, 1e-12)) - 1
-    hi = np.ceil(win[:, 1:2] / max(choice.arc_step, 1e-12)) + 1
-    hit = ((forb & (idx >= lo) & (idx <= hi) & (win[:, 0:1] <= win[:, 1:2])).any(axis=1))[first:last]
+    hit = (forb & reachable(trajectory_windows(ctx, None, choice), one)[0]).any(axis=1)[first:last]
     k = np.flatnonzero(hit)
     return int(first + k[0]) if k.size else None
+
+
+def reachable(windows: np.ndarray, fam: Family) -> np.ndarray:
+    """(C, K, P) bool: the vertices of ``fam`` inside each candidate's arc window per slab
+    ``windows`` (C, K, 2) (m), with the speed search's margin of one vertex either side."""
+    step = np.maximum(fam.arc_step, 1e-12).astype(windows.dtype)[:, None, None]  # in the windows' precision
+    idx = np.arange(fam.vertices.shape[1])[None, None, :]
+    lo, hi = windows[:, :, 0:1], windows[:, :, 1:2]
+    return (idx >= np.floor(lo / step) - 1) & (idx <= np.ceil(hi / step) + 1) & (lo <= hi)
 
 
 def forbidden_for(ctx: Context, fam: Family, own: bool = True, agent: Agent | None = None,
