@@ -42,8 +42,9 @@ class PlannerOptions:
     # the sets of the agents above it only, as they stand after their own steering: the sets it
     # must keep out of when placed (priority planning of the families; one round). Without updates
     # the choices are final and made together, and only mutual rounds let a higher agent make room
-    # (the shipped city3d: its agent north covered under priority rounds, solved under
-    # sequential ones); with updates every choice is revised at the next one. "sequential": a
+    # (the shipped city3d: its agent north covered under a priority round, before the placement
+    # re-steered, solved under sequential ones); with updates every choice is revised at the
+    # next one. "sequential": a
     # round's fields see every other set, as already replaced in it (Gauss-Seidel, in agent order);
     # "simultaneous": every field of a round sees the previous round's (Jacobi: independent, so an
     # engine runs them in parallel); "batched": sequential, except that consecutive steered agents
