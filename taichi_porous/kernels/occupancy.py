@@ -177,10 +177,7 @@ class Occupancy:
         same pass copies the scratch's marks out, and they are returned (``restore`` puts them
         back: a set marked once need not be marked again; marking costs a ball per vertex and
         slab, the copy one store per marked cell)."""
-        if sign not in (1, -1):
-            raise ValueError(f"sign must be +1 or -1, got {sign}")
-        if sign > 0 and self._added + 1 > self.max_agents:
-            raise OverflowError(f"more than {self.max_agents} agents in the count grid; use count_dtype='int32'")
+        self._check_sign(sign)
         if snapshot and not self.can_snapshot:
             raise ValueError(f"{self.capacity} slabs x {self.grid.cells} cells: past the int32 indices of a snapshot")
         box = self._box()
@@ -199,14 +196,18 @@ class Occupancy:
             self._empty_box()
         return marks
 
-    def add_marks(self, marks: Marks, sign: int = 1) -> None:
-        """count += sign x the set ``marks`` holds (from ``add_scratch(snapshot=True)`` on this
-        instance since its last ``use``), straight from its cells: the scratch is not touched, and
-        only the marked cells are (``add_scratch`` reads every cell of the set's slab boxes)."""
+    def _check_sign(self, sign: int) -> None:
+        """An add's sign is +1 or -1, and the count's dtype holds one more agent."""
         if sign not in (1, -1):
             raise ValueError(f"sign must be +1 or -1, got {sign}")
         if sign > 0 and self._added + 1 > self.max_agents:
             raise OverflowError(f"more than {self.max_agents} agents in the count grid; use count_dtype='int32'")
+
+    def add_marks(self, marks: Marks, sign: int = 1) -> None:
+        """count += sign x the set ``marks`` holds (from ``add_scratch(snapshot=True)`` on this
+        instance since its last ``use``), straight from its cells: the scratch is not touched, and
+        only the marked cells are (``add_scratch`` reads every cell of the set's slab boxes)."""
+        self._check_sign(sign)
         if marks.cells.size:
             self._add_cells(marks.cells, sign, *self.track_window)
         self._added += sign
@@ -532,13 +533,17 @@ class Occupancy:
     def _flat(self, k, i, j, l):
         return ((k * self.grid.shape[0] + i) * self.grid.shape[1] + j) * self.grid.shape[2] + l
 
+    @ti.func
+    def _unflat(self, f):
+        """(k, i, j, l) of the flat index ``_flat`` gives."""
+        nx, ny, nz = ti.static(self.grid.shape)
+        return f // (nx * ny * nz), f // (ny * nz) % nx, f // nz % ny, f % nz
+
     @ti.kernel
     def _add_cells(self, cells: ti.types.ndarray(dtype=ti.i32, ndim=1), sign: ti.i32, t0: ti.i32, t1: ti.i32):
         # one set's cells are distinct, so each count cell has one writer; held is shared by the slabs
-        nx, ny, nz = ti.static(self.grid.shape)
         for t in range(cells.shape[0]):
-            f = cells[t]
-            k, i, j, l = f // (nx * ny * nz), f // (ny * nz) % nx, f // nz % ny, f % nz
+            k, i, j, l = self._unflat(cells[t])
             old = ti.cast(self.count[k, i, j, l], ti.i32)
             c = old + sign
             self.count[k, i, j, l] = ti.cast(c, self.count.dtype)
@@ -548,10 +553,9 @@ class Occupancy:
     @ti.kernel
     def _restore(self, cells: ti.types.ndarray(dtype=ti.i32, ndim=1), box: ti.types.ndarray(dtype=ti.i32, ndim=1),
                  k0: ti.i32, rows: ti.types.ndarray(dtype=ti.i32, ndim=2)):
-        nx, ny, nz = ti.static(self.grid.shape)
         for t in range(cells.shape[0]):
-            f = cells[t]
-            self.scratch[f // (nx * ny * nz), f // (ny * nz) % nx, f // nz % ny, f % nz] = ti.u8(1)
+            k, i, j, l = self._unflat(cells[t])
+            self.scratch[k, i, j, l] = ti.u8(1)
         for a in range(8):
             self.box[a] = box[a]
         for k, a in ti.ndrange(rows.shape[0], 6):
