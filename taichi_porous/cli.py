@@ -192,7 +192,10 @@ def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="pri
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
-
+    if round_update == "priority" and yield_to != "priority":
+        raise InputError("<command line>", "--round-update", round_update,
+                         "sequential, batched or simultaneous with --yield-to all (priority rounds steer by "
+                         "the higher-priority agents' sets)")
     return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate, coarsen=field_coarsen),
                           update_interval=update_interval, slab_count=slab_count,
                           family_slack=slack, inspect=inspect, yield_to=yield_to, round_update=round_update,

@@ -333,6 +333,8 @@ def test_same_answer_twice_in_separate_processes(tmp_path):
     (["bench", "scale", "--rounds", "abc"], "'--rounds': 'abc'"),
     (["bench", "solve", "--fused-n", "-1"], "'--fused-n': -1"),
     (["plan", "scenarios/paper-fig6.toml", "--no-such-flag"], "'--no-such-flag'"),
+    (["plan", "scenarios/paper-fig6.toml", "--out", "x.json", "--update-interval", "1", "--yield-to", "all",
+      "--round-update", "priority"], "--round-update = 'priority'"),
     (["plan"], "'SCENARIO'"),
     (["no-such-command"], "'no-such-command'"),
 ])
