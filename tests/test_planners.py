@@ -122,16 +122,17 @@ def test_centralized_head_on_pair_converges():
     assert len(sweeps) <= 4 and sweeps[-1] == 0
 
 
-def _pair(crossing: bool):
+def _pair(crossing: bool, lead: float = 0.0):
     """Two planar agents: a flies east; b flies east on a lane 3 m north, or (``crossing``) north
-    across a's path, where both arrive at the same times at any admissible speed."""
+    across a's path, where both arrive at the same times at any admissible speed (a starting
+    ``lead`` m nearer the crossing: earlier)."""
     agent = {"arrival_time": 12, "v_min": 0.4, "v_max": 1.0, "omega_max": 1.5}
     b = ({"start": [0, -1.6, 0], "goal": [0, 1.6, 0]} if crossing else
          {"start": [-1.6, 1.5, 0], "goal": [1.6, 1.5, 0]})
     return scenario.from_dict({
         "version": 1, "name": "pair", "separation": 0.3, "time_step": 0.1,
         "domain": {"min": [-2, -2, 0], "max": [2, 2, 0], "cells": [96, 96, 1]},
-        "agents": [{"id": "a", "start": [-1.6, -1.5 if not crossing else 0.0, 0],
+        "agents": [{"id": "a", "start": [-1.6 + lead, -1.5 if not crossing else 0.0, 0],
                     "goal": [1.6, -1.5 if not crossing else 0.0, 0], **agent}, {"id": "b", **b, **agent}]})
 
 
@@ -183,6 +184,26 @@ def test_priority_rounds_steer_an_agent_by_the_sets_above_it_only():
         assert plans[rounds].status == "solved" and report.ok, (rounds, plans[rounds].failures)
     assert steered["priority"] == ["b"] and plans["priority"].metrics["steering"]["resteered"] >= 1
     assert "a" in steered["sequential"]
+
+
+def test_a_priority_round_steers_only_an_agent_blocked_by_the_sets_above_it():
+    """With updates a priority round steers an agent only when no speed profile on its family
+    keeps out of the sets above it (``priority_steer_when="blocked"``, the default): b crosses
+    a's path after a has passed at any admissible speed, so b is not steered, though its family
+    meets a's set in slabs in which b can be there (the "overlap" test, which steers b). b, placed
+    under a, yields by its speed profile. Both plans verify."""
+    from dataclasses import replace
+
+    s = _pair(True, lead=1.2)  # a is at the crossing within [0.4, 1] s, b within [1.6, 4] s
+    steered = {}
+    for when in ("blocked", "overlap"):
+        names = steered.setdefault(when, [])
+        options = replace(_planner_options(64, 2.0, 0.1), priority_steer_when=when)
+        p, report, _ = run_plan(s, "decentralized", options,
+                                lambda msg: names.append(msg.rsplit(" ", 1)[-1]) if msg.startswith("epoch 1/")
+                                and ": field " in msg and " round 1:" not in msg else None)
+        assert p.status == "solved" and report.ok, (when, p.failures)
+    assert steered["blocked"] == [] and steered["overlap"] == ["b"], steered
 
 
 def test_an_agent_in_the_air_continues_its_path_until_steered():
@@ -286,10 +307,10 @@ def test_an_agent_covered_at_an_update_holds_its_trajectory_and_the_plan_stays_s
     grounded = {a.id for a in p.agents} - {a.id for a in flew}
     assert grounded == {f["agent"] for f in p.failures}
     # an agent is grounded only at the last update by its departure (one departing at the next
-    # update flies this one's plan): earlier failures are deferred
+    # update flies this one's plan): before, it is not placed
     start = {a.id: a.start_time for a in s.agents}
     assert all(f["time"] <= start[f["agent"]] <= f["time"] + 15.0 for f in p.failures), p.failures
-    assert p.metrics["steering"].get("deferred_departures", 0) >= 1  # that rule was exercised too
+    assert p.metrics["steering"].get("later_departures", 0) >= 1  # that rule was exercised too
     assert {c.name for c in report.checks if not c.ok} <= {"format"}
     checked = {c.name for c in report.checks if c.checked}
     assert {"separation", "clearance", "speed_max", "speed_min", "turn_rate", "climb"} <= checked

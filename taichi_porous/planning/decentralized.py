@@ -19,11 +19,12 @@ so the plan stays decentralized.
 
 Families come in rounds (``PlannerOptions.rounds``, ``round_update``): the first from the map
 alone, later ones steered by the others' sets as risk. With updates and by priority there is one
-"priority" round, in the placement's order: each agent is tested against the sets of those above
-it as they stand, and steered by them alone, so one pass steers each agent by what it must keep
-out of; an agent that finds no speed profile in a later placement pass (the sets above it
-changed: a promotion, a held trajectory) is steered by those placed above it then and tried
-again, once per pass. An agent in the air starts each epoch from the rest of its last path
+"priority" round, in the placement's order: each agent whose family has no speed profile clear of
+the sets of those above it as they stand, over the rest of its flight, is steered by them alone
+(``PlannerOptions.priority_steer_when``), so one pass steers each agent by what it must keep out
+of; an agent that finds no speed profile in a later placement pass (the sets above it changed: a
+promotion, a held trajectory) is steered by those placed above it then and tried again, once per
+pass. An agent in the air starts each epoch from the rest of its last path
 (``continue_in_air``): a one-candidate family every agent can rebuild, solved again only if the
 round steers it. Without updates the choices are final and made together, and only mutual
 (sequential) rounds, in which every field sees every other set, let a higher agent make room.
@@ -36,12 +37,12 @@ to it; two held trajectories are checked against each other exactly (closest app
 sampled linear motion, as flown, over the commit window and the next), since both are known. A
 held trajectory that meets one held above it is refused and its agent plans from its family at
 the top; if that fails too, it holds its trajectory when that is clear over the commit window
-alone, else planning stops. An agent that departs after the next update and finds no plan now
-is not failed: it plans again at that update, like every agent (a plan found now would not be
-flown either). One on the ground whose set is empty over every slab an epoch reads (its steering
-window, its commit window and the next) is not planned in that epoch at all: it bears on no
-choice made then. While an agent waits at its start its map-only family is a function of the
-agent alone, so it is computed once.
+alone, else planning stops. An agent that departs after the next update is not placed (a plan
+found now would not be flown) nor, in a priority round, steered: its map-only set counts for the
+others, and it plans at that update, like every agent. One on the ground whose set is empty over
+every slab an epoch reads (its steering window, its commit window and the next) is not planned in
+that epoch at all: it bears on no choice made then. While an agent waits at its start its
+map-only family is a function of the agent alone, so it is computed once.
 """
 from __future__ import annotations
 
@@ -147,6 +148,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
     if options.round_update == "priority" and options.yield_to != "priority":
         raise ValueError("round_update 'priority' steers each field by the sets of higher-priority agents: "
                          "it needs yield_to 'priority'")
+    if options.priority_steer_when not in ("blocked", "overlap"):
+        raise ValueError(f"priority_steer_when must be 'blocked' or 'overlap', not {options.priority_steer_when!r}")
     if options.round_batch < 1:
         raise ValueError(f"round_batch must be >= 1, not {options.round_batch}")
     engine = engine or Local()
@@ -271,17 +274,19 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         def in_conflict(a, counted=True):
             """Whether a's field is steered this round. ``counted``: the count holds a's set, which
             is left in the scratch (the others' sets are the count minus the scratch); else the
-            count holds the others' only. Without updates, when no speed profile on its family
-            keeps out of the others' current sets (steering serves to find one; the choice is
-            final). With updates, when a vertex of its family lies in a cell the others' sets
-            hold in a slab of the steering window in which the agent can be at that vertex (its
-            own window there, one vertex either side): the next epoch starts from where it then
-            is, and families steered apart leave room for it (measured: keeping those that merely
-            had a profile left the Fig. 11 pair covered at the first update). Either test is a
-            function of shared information like the rest; an empty family is steered."""
+            count holds the others' only. "Blocked": when no speed profile on its family keeps out
+            of the others' current sets over the rest of its flight (steering serves to find one);
+            without updates, and in priority rounds (``PlannerOptions.priority_steer_when``). In
+            the other rounds with updates, "overlap": when a vertex of its family lies in a cell
+            the others' sets hold in a slab of the steering window in which the agent can be at
+            that vertex (its own window there, one vertex either side): the next epoch starts from
+            where it then is, and families steered apart leave room for it (measured: keeping
+            those that had a profile over the two windows a choice reads left the Fig. 11 pair
+            covered at the first update). Either test is a function of shared information like
+            the rest; an empty family is steered."""
             if counted:
                 mark(ctx, a, states[a.id], shared[a.id])
-            if interval:
+            if interval and (options.priority_steer_when == "overlap" or not by_rank):
                 fam = shared[a.id]
                 if fam.size == 0:
                     return True
@@ -294,12 +299,20 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
             """One "priority" round: in the placement's order (those holding at their goals, then
             those in the air, then by rank), each agent is tested against the sets of those above
             it as they now stand, which the count then holds, and steered by them alone; then its
-            set joins the count. These are the sets it must keep out of when it is placed."""
+            set joins the count. These are the sets it must keep out of when it is placed. One
+            departing after the next update joins with its map-only set, untested: it is steered
+            in the epoch it departs in, from the sets of then."""
             with ctx.timer.phase("aggregation"):
                 for a in active:
                     if states[a.id].arrived:
                         put_in(a)
             for a in sorted(moving, key=lambda a: (not states[a.id].airborne, rank[a.id])):
+                if t_end < a.start_time:
+                    # it departs after the next update, is planned again there from its start, and
+                    # no choice of its is flown before: its family stays the map-only one
+                    with ctx.timer.phase("aggregation"):
+                        put_in(a)
+                    continue
                 with ctx.timer.phase("aggregation"):
                     conflict = in_conflict(a, counted=False)
                     if not conflict:
@@ -445,7 +458,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         reorders = 0
         resteered = {}  # agent id -> the placement pass that steered its field again
         for placement in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
-            choices, epoch_failures, to_keep, deferred = {}, [], [], set()
+            choices, epoch_failures, to_keep, waiting_now = {}, [], [], set()
             placed = False
             if by_priority:
                 # an agent holding at its goal cannot give way: it ranks above every flying one;
@@ -470,10 +483,13 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         k = conflict_slab(ctx, kept[a.id], own=False, first=first_slab, last=lookahead_end_slab)
                         k_now = k is not None and k < commit_end_slab
                         near_now, near_later = [], []  # kept ones it meets before t_end, and only after
-                        for b, _, other, b_short in held:
+                        for b, _, other, _ in held:
                             if _closest_approach(samples[:n_commit], other[:n_commit]) < scenario.separation:
                                 near_now.append(b.id)
-                            elif not (short or b_short) and _closest_approach(samples, other) < scenario.separation:
+                            # over the next window too, also against one held short: that one
+                            # flies on along the same trajectory and is held again at the next
+                            # update (the 1000-agent bench city stopped there, two held 6.7 m apart)
+                            elif not short and _closest_approach(samples, other) < scenario.separation:
                                 near_later.append(b.id)
                     later = not short and ((k is not None and not k_now) or bool(near_later))
                     if k_now or near_now or later:
@@ -493,7 +509,11 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 if held and not placed:
                     _mark_kept(ctx, held, t_u)
                     placed = True
-                if not st.arrived:
+                if not st.arrived and t_end < a.start_time:
+                    # it departs after the next update and plans again there, from the sets rebuilt
+                    # then: a choice now would not be flown. Its set counts for those below it
+                    waiting_now.add(a.id)
+                elif not st.arrived:
                     say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s: speed profile {a.id}")
                     with ctx.timer.phase("prediction_sets"):
                         if not by_priority:  # the count holds a's set: the scratch is subtracted
@@ -510,7 +530,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         forbidden = forbidden_for(ctx, fam, own=not by_priority, slabs=(first, end))
                     choice, reason = choose(ctx, a, st, fam, forbidden)
                     if (choice is None and by_rank and placement > 0 and resteered.get(a.id) != placement
-                            and options.rounds > 1 and t_end >= a.start_time):
+                            and options.rounds > 1):
                         # the sets above it changed since its priority round (an agent promoted or
                         # holding): it is steered by them as they now stand, and tried again
                         resteered[a.id] = placement
@@ -522,12 +542,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         with ctx.timer.phase("prediction_sets"):
                             forbidden = forbidden_for(ctx, fam, own=False, slabs=(first, end))
                         choice, reason = choose(ctx, a, st, fam, forbidden)
-                    if choice is None and t_end < a.start_time:
-                        # it departs after the next update and plans again then, from the sets
-                        # rebuilt there (a plan found now would not be flown either): not a
-                        # failure yet; its set stays in the count for those below it
-                        deferred.add(a.id)
-                    elif choice is None:
+                    if choice is None:
                         if by_priority:
                             reason = reason.replace("covered by the others'", "covered by the higher-priority agents'")
                             if on_last_path(a):
@@ -585,8 +600,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 continue
             reorders += 1
             rank[blocked] = min(rank.values()) - 1
-        if deferred:
-            ctx.steering["deferred_departures"] = ctx.steering.get("deferred_departures", 0) + len(deferred)
+        if waiting_now:
+            ctx.steering["later_departures"] = ctx.steering.get("later_departures", 0) + len(waiting_now)
         for f in epoch_failures:
             f.pop("kept", None)
             if not states[f["agent"]].airborne:

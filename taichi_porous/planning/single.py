@@ -53,6 +53,13 @@ class PlannerOptions:
     round_update: str | None = None
     round_batch: int = 8
     risk_gain: float = 3.0
+    # when a priority round steers an agent's field: "blocked", when no speed profile on its
+    # family keeps out of the sets above it over the rest of its flight; "overlap", when a vertex
+    # of its family lies in a cell those sets hold in a slab in which it can be there (the test of
+    # the other rounds with updates). On the 1000-agent bench scale city "blocked" steers 1510
+    # agent-epochs against 5396, in 0.61x the time, and arrives 451 against 453 (README, Planning
+    # at scale)
+    priority_steer_when: str = "blocked"
     risk_lookahead: float | None = None  # s of others' prediction sets that steer a field (default: 2 updates or a quarter of the horizon)
     inspect: bool = False  # collect fields, streamlines and prediction sets for the viewer
     # decentralized: whom an agent avoids. "priority": the prediction sets of higher-priority agents
