@@ -178,6 +178,12 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
 
     for e, t_u in enumerate(epochs):
         t_end = epochs[e + 1] if e + 1 < len(epochs) else horizon
+
+        def departs_later(a):
+            """a departs after the next update: it plans there, from its start and the sets of
+            then, and no choice made now would be flown (it is neither steered nor placed now)."""
+            return t_end < a.start_time
+
         # agents ordered to land now: the rest of their last path leads to the old goal, so they
         # never keep to it (without a landing plan, planning stops). An order to one that arrived
         # and left the airspace before now reaches nobody (one arriving now is still there)
@@ -307,9 +313,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     if states[a.id].arrived:
                         put_in(a)
             for a in sorted(moving, key=lambda a: (not states[a.id].airborne, rank[a.id])):
-                if t_end < a.start_time:
-                    # it departs after the next update, is planned again there from its start, and
-                    # no choice of its is flown before: its family stays the map-only one
+                if departs_later(a):  # its family stays the map-only one
                     with ctx.timer.phase("aggregation"):
                         put_in(a)
                     continue
@@ -509,9 +513,7 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 if held and not placed:
                     _mark_kept(ctx, held, t_u)
                     placed = True
-                if not st.arrived and t_end < a.start_time:
-                    # it departs after the next update and plans again there, from the sets rebuilt
-                    # then: a choice now would not be flown. Its set counts for those below it
+                if not st.arrived and departs_later(a):  # its set counts for those below it
                     waiting_now.add(a.id)
                 elif not st.arrived:
                     say(f"epoch {e + 1}/{len(epochs)} t={t_u:.1f}s: speed profile {a.id}")
@@ -612,10 +614,8 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         for a in active:
             st = states[a.id]
             if a.id not in choices:
-                continue
+                continue  # as one that departs later: its state stays its start
             c = choices[a.id]
-            if t_end < a.start_time:
-                continue  # not yet in the airspace: its state stays its start
             stop = min(t_end, c.arrival_time)
             pieces[a.id].append((t_u, stop, c))
             planned_for[a.id] = a
