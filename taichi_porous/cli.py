@@ -31,6 +31,11 @@ ROUND_UPDATE = click.option("--round-update", type=click.Choice(["priority", "se
 ROUNDS = click.option("--rounds", type=click.IntRange(1, 20), default=3, show_default=True,
                       help="Decentralized family rounds per planning epoch: the first from the map alone, each "
                            "later one steers the fields by the others' prediction sets.")
+STEER_WHEN = click.option("--steer-when", type=click.Choice(["blocked", "overlap"]), default="blocked",
+                          show_default=True,
+                          help="Decentralized priority rounds: steer an agent's field when no speed profile on its "
+                               "family keeps out of the sets above it (blocked), or when its family meets them "
+                               "where it can be (overlap).")
 FIELD_COARSEN = click.option("--field-coarsen", type=click.IntRange(1, 8), default=1, show_default=True,
                              help="Solve each Darcy field on blocks of N cells per axis (the axes N divides): "
                                   "~N^3 x fewer unknowns; streamlines and paths still avoid the scenario grid's solid.")
@@ -188,7 +193,7 @@ def field(scenario_path, agent_id, out, solver, tol, seeds, arch, precision):
 
 
 def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="priority", surrogate=None,
-                     field_coarsen=1, slab_count=None, round_update=None, rounds=3):
+                     field_coarsen=1, slab_count=None, round_update=None, rounds=3, steer_when="blocked"):
     from .planning.field import FieldOptions
     from .planning.single import PlannerOptions
 
@@ -199,7 +204,7 @@ def _planner_options(seeds, update_interval, slack, inspect=False, yield_to="pri
     return PlannerOptions(field=FieldOptions(seeds=seeds, surrogate=surrogate, coarsen=field_coarsen),
                           update_interval=update_interval, slab_count=slab_count,
                           family_slack=slack, inspect=inspect, yield_to=yield_to, round_update=round_update,
-                          rounds=rounds)
+                          rounds=rounds, priority_steer_when=steer_when)
 
 
 def _slab_count(s, slab_seconds):
@@ -318,12 +323,13 @@ def _summary(plan, report) -> str:
 @SLAB_SECONDS
 @ROUND_UPDATE
 @ROUNDS
+@STEER_WHEN
 @click.option("--quiet", is_flag=True, help="No progress on stderr.")
 @ARCH
 @PRECISION
 def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_slack, priority_order, yield_to,
          rrd_path, png_path, data_dir, max_memory, basis_path, engine_name, address, workers, field_coarsen,
-         slab_seconds, round_update, rounds, quiet, arch, precision):
+         slab_seconds, round_update, rounds, steer_when, quiet, arch, precision):
     """Plan all agents of a scenario, verify the plan, write it (exit 3 if infeasible)."""
     from . import resources
 
@@ -349,7 +355,8 @@ def plan(scenario_path, method, out, csv_path, update_interval, seeds, family_sl
     order = priority_order.split(",") if priority_order else None
     options = _planner_options(seeds, update_interval, family_slack, inspect=bool(rrd_path or png_path),
                                yield_to=yield_to, surrogate=basis, field_coarsen=field_coarsen,
-                               slab_count=slab_count, round_update=round_update, rounds=rounds)
+                               slab_count=slab_count, round_update=round_update, rounds=rounds,
+                               steer_when=steer_when)
     engine = _engine(engine_name, address, workers, method)
     try:
         p, report, inspection = run_plan(s, method, options, progress, order, engine)

@@ -153,8 +153,11 @@ def test_count_is_sum_of_scratches_and_remove(column_loops, clear):
     np.testing.assert_array_equal(occ.count_numpy(), total - scratches[1])
     occ.clear_scratch()
     assert not occ.scratch_numpy().any()
+    occ.mark(*agents[2], radius)  # a reset empties a scratch that holds marks too (its boxes only)
     occ.reset()
-    assert not occ.count_numpy().any()
+    assert not occ.count_numpy().any() and not occ.scratch_numpy().any()
+    occ.mark(*agents[3], radius)  # and the scratch marks afresh after it
+    np.testing.assert_array_equal(occ.scratch_numpy(), scratches[3])
 
 
 @pytest.mark.parametrize("column_loops", [False, True])

@@ -192,13 +192,11 @@ def test_a_priority_round_steers_only_an_agent_blocked_by_the_sets_above_it():
     a's path after a has passed at any admissible speed, so b is not steered, though its family
     meets a's set in slabs in which b can be there (the "overlap" test, which steers b). b, placed
     under a, yields by its speed profile. Both plans verify."""
-    from dataclasses import replace
-
     s = _pair(True, lead=1.2)  # a is at the crossing within [0.4, 1] s, b within [1.6, 4] s
     steered = {}
     for when in ("blocked", "overlap"):
         names = steered.setdefault(when, [])
-        options = replace(_planner_options(64, 2.0, 0.1), priority_steer_when=when)
+        options = _planner_options(64, 2.0, 0.1, steer_when=when)  # plan --steer-when
         p, report, _ = run_plan(s, "decentralized", options,
                                 lambda msg: names.append(msg.rsplit(" ", 1)[-1]) if msg.startswith("epoch 1/")
                                 and ": field " in msg and " round 1:" not in msg else None)
@@ -332,6 +330,31 @@ def test_kept_marks_give_the_same_plan_as_marking_again():
     again = decentralized.plan(s, replace(options, cache_marks=False)).plan
     assert kept.metrics["marks"]["restored"] > 0 and "marks" not in again.metrics
     assert_same_plan(kept, again)
+
+
+def test_a_placement_pass_that_repeats_the_last_one_keeps_its_count_and_choices(monkeypatch):
+    """A pass after a promotion places the agents above the promoted one's old place against the
+    same sets as the last pass: it keeps the last pass's count up to there (the sets put after it
+    taken out, or with many of them the count zeroed and the repeated ones put back) and its
+    choices (``PlannerOptions.repeat_choices``) instead of zeroing the count and searching again,
+    and the plan is the one every search gives."""
+    from dataclasses import replace
+
+    from conftest import assert_same_plan
+    from taichi_porous.bench.scenarios import random_city
+    from taichi_porous.planning import decentralized
+
+    s = scenario.from_dict(random_city(30, 1, cells=(64, 64, 8), size=(1000.0, 1000.0, 120.0), towers=12,
+                                       departure_window=40.0, start_spacing=80.0, after_arrival="remove"))
+    options = _planner_options(16, 15.0, 0.1)
+    searched = decentralized.plan(s, replace(options, repeat_choices=False)).plan
+    assert "repeated" not in searched.metrics["steering"]
+    taken_out = decentralized.plan(s, options).plan
+    monkeypatch.setattr(decentralized, "_REBUILD_PUTS", -10**9)  # always zeroed and put back
+    put_back = decentralized.plan(s, options).plan
+    for repeated in (taken_out, put_back):
+        assert repeated.metrics["steering"].get("repeated", 0) > 0
+        assert_same_plan(repeated, searched)
 
 
 def test_a_waiting_agent_gets_one_map_only_family_and_is_known_an_update_before_it_departs():

@@ -330,6 +330,7 @@ def test_same_answer_twice_in_separate_processes(tmp_path):
 
 @pytest.mark.parametrize("args, key", [
     (["plan", "scenarios/paper-fig6.toml", "--out", "x.json", "--rounds", "0"], "'--rounds': 0"),
+    (["plan", "scenarios/paper-fig6.toml", "--out", "x.json", "--steer-when", "always"], "'--steer-when': 'always'"),
     (["bench", "scale", "--rounds", "abc"], "'--rounds': 'abc'"),
     (["bench", "solve", "--fused-n", "-1"], "'--fused-n': -1"),
     (["plan", "scenarios/paper-fig6.toml", "--no-such-flag"], "'--no-such-flag'"),

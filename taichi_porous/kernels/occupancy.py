@@ -116,6 +116,8 @@ class Occupancy:
         # a snapshot's flat int32 indices reach every (slab, cell) pair
         self.can_snapshot = self.capacity * grid.cells < 2**31
         self._box_known, self._box_value = False, None  # the host's copy of ``box`` (``_box``)
+        self.scratch.fill(0)
+        self._empty_box()
         self.reset()
 
     # ------------------------------------------------------------------ host API
@@ -137,11 +139,12 @@ class Occupancy:
         return n * self._count_itemsize + n + 8 * 4 + self.capacity * 6 * 4 + 4 * self.grid.cells
 
     def reset(self) -> None:
-        """Zero the counts and the scratch (the tracked window stays, with nothing held)."""
+        """Zero the counts and the scratch (the tracked window stays, with nothing held). The
+        scratch is zero outside its slab boxes, so only those are cleared: a fill of the whole
+        scratch was a third of a reset's time (the planner resets once per placement pass)."""
         self.count.fill(0)
-        self.scratch.fill(0)
+        self.clear_scratch()
         self.held.fill(0)
-        self._empty_box()
         self._added = 0
 
     def mark(self, vertices, count, arc, windows, radius: float, accumulate: bool = False) -> None:

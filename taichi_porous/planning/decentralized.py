@@ -42,7 +42,10 @@ found now would not be flown) nor, in a priority round, steered: its map-only se
 others, and it plans at that update, like every agent. One on the ground whose set is empty over
 every slab an epoch reads (its steering window, its commit window and the next) is not planned in
 that epoch at all: it bears on no choice made then. While an agent waits at its start its
-map-only family is a function of the agent alone, so it is computed once.
+map-only family is a function of the agent alone, so it is computed once. A placement pass that
+repeats the last one up to an agent (the same agents in the same order, with the same sets: a
+promotion of an agent on the ground leaves every one in the air where it was) keeps the last
+pass's count and choices up to there (``PlannerOptions.repeat_choices``; the same plan).
 """
 from __future__ import annotations
 
@@ -61,6 +64,10 @@ from .single import (AgentState, Context, PlannerOptions, add, choose, conflict_
 
 
 _REORDERS = 8  # at most, per epoch, by priority: promotions of a blocked agent to the top
+# a placement pass that repeats the last one up to an agent takes the last pass's later sets out
+# of the count unless that is this many more puts than zeroing it (~0.1 s on the 1000-agent bench
+# city, a put there ~1 ms) and putting the repeated ones back
+_REBUILD_PUTS = 64
 
 
 def _others_risk(ctx, first_slab: int, last_slab: int, gain: float) -> np.ndarray:
@@ -73,6 +80,11 @@ def _boxes_meet(a: np.ndarray, b: np.ndarray) -> bool:
     """Whether two sets' per-slab boxes (S, 6) [i0, i1, j0, j1, l0, l1] (inclusive; empty: i0 > i1)
     meet in some slab."""
     return bool((np.maximum(a[:, 0::2], b[:, 0::2]) <= np.minimum(a[:, 1::2], b[:, 1::2])).all(axis=1).any())
+
+
+def _same(a: tuple, b: tuple) -> bool:
+    """Whether two signatures (``plan``'s ``signature``) are of the same objects."""
+    return all(x is y for x, y in zip(a, b))
 
 
 def _samples(ctx, choice, t0: float, t1: float) -> np.ndarray:
@@ -461,6 +473,19 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
         first_slab = ctx.slabs.index(t_u)
         reorders = 0
         resteered = {}  # agent id -> the placement pass that steered its field again
+
+        def signature(a):
+            """What a's placement depends on besides those placed above it: itself, its families, and
+            the trajectory it holds (and how), if it holds one. A pass repeats the last one while
+            every agent so far has the signature it had then (compared by identity, ``_same``):
+            then the count it is placed against is the same, and so is its placement."""
+            return a, shared[a.id], own[a.id], kept.get(a.id), a.id in short_hold
+
+        # per agent of the last pass, in order, up to its first miss: (signature, choice or None,
+        # its entry in held or None)
+        last_pass = []
+        last_puts = []  # (position, agent, family) of every set the last pass put in the count, in order
+        last_kept_at = None  # position at which the last pass marked the kept trajectories (None: none kept)
         for placement in range(2 * len(active) + _REORDERS + 3 if by_priority else 1):
             choices, epoch_failures, to_keep, waiting_now = {}, [], [], set()
             placed = False
@@ -471,10 +496,47 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                 # planning; they would stay grounded)
                 active.sort(key=lambda a: (not states[a.id].arrived, a.id not in kept, not states[a.id].airborne,
                                            rank[a.id]))
-                ctx.occupancy.reset()  # from here on the count holds the sets of the agents already placed
+            # the count holds the sets of the agents already placed: the last pass's, taken out
+            # back to the part of it this pass repeats (the first ``same`` agents), else none
+            same = 0
+            if by_priority and options.repeat_choices:
+                while same < min(len(last_pass), len(active)) and _same(last_pass[same][0], signature(active[same])):
+                    same += 1
+                if last_kept_at is not None and last_kept_at >= same:
+                    same = 0  # the kept trajectories' marks are not kept: the count is built anew
+            if same:
+                with ctx.timer.phase("prediction_sets"):
+                    after = [x for x in last_puts if x[0] >= same]
+                    if len(after) <= len(last_puts) - len(after) + _REBUILD_PUTS:
+                        for _, b, fam in reversed(after):
+                            put(ctx, b, states[b.id], fam, -1)
+                        ctx.occupancy.clear_scratch()
+                    else:  # fewer sets to put back than to take out: zeroed and built again
+                        ctx.occupancy.reset()
+                        _mark_kept(ctx, [x[2] for x in last_pass[:same] if x[2] is not None], t_u)
+                        for _, b, fam in last_puts[:len(last_puts) - len(after)]:
+                            put(ctx, b, states[b.id], fam, +1)
+                ctx.steering["repeated"] = ctx.steering.get("repeated", 0) + same
+            elif by_priority:
+                ctx.occupancy.reset()
             held = []  # (agent, choice, samples, short) of the kept trajectories placed so far, marked after the last
-            for a in active:
+            this_pass = last_pass[:same]
+            puts = [x for x in last_puts if x[0] < same]
+            kept_at = last_kept_at if same else None
+            for i, a in enumerate(active):
                 st = states[a.id]
+                if i < same:  # placed as on the last pass: its set is in the count
+                    _, choice, held_entry = this_pass[i]
+                    if held_entry is not None:
+                        held.append(held_entry)
+                        choices[a.id] = choice
+                        continue
+                    placed = placed or bool(held)  # the kept ones' marks are in the count too
+                    if choice is not None:
+                        choices[a.id] = choice
+                    elif not st.arrived:
+                        waiting_now.add(a.id)
+                    continue
                 if a.id in kept:
                     # against those holding at their goals (the count so far) by their sets, against
                     # the kept ones above it exactly: both trajectories are known, and their slab
@@ -509,10 +571,11 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                         break
                     choices[a.id] = kept[a.id]
                     held.append((a, kept[a.id], samples, short))
+                    this_pass.append((signature(a), kept[a.id], held[-1]))
                     continue
                 if held and not placed:
                     _mark_kept(ctx, held, t_u)
-                    placed = True
+                    placed, kept_at = True, i
                 if not st.arrived and departs_later(a):  # its set counts for those below it
                     waiting_now.add(a.id)
                 elif not st.arrived:
@@ -550,23 +613,32 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                             if on_last_path(a):
                                 if a.id not in refused:
                                     to_keep.append(a)  # placed on the next pass, above the flying ones
+                                    this_pass.append(None)  # a miss: nothing below it repeats
                                     continue
                                 if a.id in clear_now and a.id not in short_hold:
                                     # last resort: it holds its trajectory, clear up to the next update
                                     short_hold.add(a.id)
                                     to_keep.append(a)
+                                    this_pass.append(None)
                                     continue
                         epoch_failures.append({"agent": a.id, "time": round(t_u, 6), "reason": reason})
                         if by_priority and (st.airborne or not give_up):
                             break
+                        this_pass.append(None)
                         continue
                     else:
                         choices[a.id] = choice
                 if by_priority:
                     with ctx.timer.phase("prediction_sets"):
                         put(ctx, a, st, shared[a.id], +1)
+                    puts.append((i, a, shared[a.id]))
+                this_pass.append((signature(a), choices.get(a.id), None))
             if held and not placed:
                 _mark_kept(ctx, held, t_u)
+                kept_at = len(active)
+            # up to its first miss (an agent without a choice leaves its set out of the count)
+            last_pass = this_pass[:this_pass.index(None)] if None in this_pass else this_pass
+            last_puts, last_kept_at = puts, kept_at
             if to_keep:  # whatever else failed on this pass is tried again with them kept
                 kept.update((a.id, pieces[a.id][-1][2]) for a in to_keep)
                 ctx.steering["held_trajectories"] = ctx.steering.get("held_trajectories", 0) + len(to_keep)

@@ -75,6 +75,12 @@ class PlannerOptions:
     # and state stay (the decentralized planner's rounds and placement passes mark each family
     # several times; the other planners do not ``add``, so nothing is copied); the same plans
     cache_marks: bool = True
+    # a decentralized placement pass that repeats the last one up to an agent (the same agents in
+    # the same order, with the same sets) keeps the count the last one built up to there (the sets
+    # it put after that taken out, not the count zeroed and built again) and the placements made
+    # there, instead of searching again: the same plans (a pass after a ground agent's promotion
+    # repeats every agent in the air)
+    repeat_choices: bool = True
     # with updates, an agent in the air starts each epoch from the rest of its last path (a
     # one-candidate family every agent can rebuild, ``continuation``) instead of a map-only field
     # from where it is: its field is solved again only when a round steers it
