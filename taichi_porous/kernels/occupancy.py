@@ -141,7 +141,8 @@ class Occupancy:
     def reset(self) -> None:
         """Zero the counts and the scratch (the tracked window stays, with nothing held). The
         scratch is zero outside its slab boxes, so only those are cleared: a fill of the whole
-        scratch was a third of a reset's time (the planner resets once per placement pass)."""
+        scratch was more than half of a reset's time on the 1000-agent bench city's grid (the
+        planner resets once per placement pass)."""
         self.count.fill(0)
         self.clear_scratch()
         self.held.fill(0)

@@ -117,6 +117,24 @@ def _mark_kept(ctx, held, t_u: float) -> None:
             ctx.occupancy.add_scratch(+1, clear=True)
 
 
+def _count_back(ctx, states, stay, later, held, t_u: float) -> None:
+    """Bring the count of a placement pass's end back to its first agents: it holds the sets
+    ``stay`` and ``later`` [(position, agent, family)] that the pass put, and the kept
+    trajectories ``held`` [(agent, choice, ...)] from t_u; afterwards only ``stay`` and ``held``.
+    ``later`` is taken out, unless that is more than ``_REBUILD_PUTS`` puts beyond zeroing the
+    count and putting ``held`` and ``stay`` back."""
+    with ctx.timer.phase("prediction_sets"):
+        if len(later) <= len(stay) + _REBUILD_PUTS:
+            for _, a, fam in reversed(later):
+                put(ctx, a, states[a.id], fam, -1)
+            ctx.occupancy.clear_scratch()
+        else:
+            ctx.occupancy.reset()
+            _mark_kept(ctx, held, t_u)
+            for _, a, fam in stay:
+                put(ctx, a, states[a.id], fam, +1)
+
+
 def hard_end_slab(slabs, t_end: float, interval, horizon: float) -> int:
     """End (exclusive) of the slabs over which an epoch's choices must clear the others' sets: its
     commit window, which ends at ``t_end`` (s, the next update), and the next one (module
@@ -504,24 +522,15 @@ def plan(scenario: Scenario, options: PlannerOptions = PlannerOptions(), progres
                     same += 1
                 if last_kept_at is not None and last_kept_at >= same:
                     same = 0  # the kept trajectories' marks are not kept: the count is built anew
+            puts = [x for x in last_puts if x[0] < same]  # positions rise: the rest come after
             if same:
-                with ctx.timer.phase("prediction_sets"):
-                    after = [x for x in last_puts if x[0] >= same]
-                    if len(after) <= len(last_puts) - len(after) + _REBUILD_PUTS:
-                        for _, b, fam in reversed(after):
-                            put(ctx, b, states[b.id], fam, -1)
-                        ctx.occupancy.clear_scratch()
-                    else:  # fewer sets to put back than to take out: zeroed and built again
-                        ctx.occupancy.reset()
-                        _mark_kept(ctx, [x[2] for x in last_pass[:same] if x[2] is not None], t_u)
-                        for _, b, fam in last_puts[:len(last_puts) - len(after)]:
-                            put(ctx, b, states[b.id], fam, +1)
+                _count_back(ctx, states, puts, last_puts[len(puts):],
+                            [x[2] for x in last_pass[:same] if x[2] is not None], t_u)
                 ctx.steering["repeated"] = ctx.steering.get("repeated", 0) + same
             elif by_priority:
                 ctx.occupancy.reset()
             held = []  # (agent, choice, samples, short) of the kept trajectories placed so far, marked after the last
             this_pass = last_pass[:same]
-            puts = [x for x in last_puts if x[0] < same]
             kept_at = last_kept_at if same else None
             for i, a in enumerate(active):
                 st = states[a.id]
